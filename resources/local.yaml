@@ -1,0 +1,8 @@
+# Resource preset "local": replay captures from a folder, OpenCV SGBM disparities.
+# Selected with SMALLCROP_ENV=local (the default). Paths come from the environment
+# (SMALLCROP_CAPTURES, SMALLCROP_OUT) or the CLI's --captures/--out.
+camera:
+  kind: replay
+disparity:
+  kind: sgbm
+  config: {}

@@ -1,0 +1,1 @@
+"""smallcrop_pipelines.capture."""

@@ -1,0 +1,280 @@
+"""Stereo rig calibration: the ``rig.yaml`` of CONTRACTS.md §1.
+
+Two value objects:
+
+* :class:`StereoRig` — a rectified pair (pinhole, shared ``fx, fy, cy``, horizontal epipolar
+  lines). Depth of a left pixel with disparity ``d`` is ``Z = fx * baseline_m / (d + cx_right - cx)``.
+* :class:`UnrectifiedRig` — raw intrinsics, distortion and the right camera's pose w.r.t. the
+  left (OpenCV ``stereoCalibrate`` convention). :mod:`smallcrop_pipelines.stereo.rectify` turns it
+  into a :class:`StereoRig` plus remap tables.
+
+Loading validates every field and raises :class:`~smallcrop_pipelines.errors.InputError`
+naming the file and the field (``rig.yaml: baseline_m: must be > 0 (got 0.0)``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from smallcrop_pipelines.errors import InputError
+
+RIG_FILENAME = "rig.yaml"
+
+
+@dataclass(frozen=True)
+class StereoRig:
+    """A rectified stereo pair (CONTRACTS.md §1, rectified form).
+
+    Attributes:
+        width, height: image size in px.
+        fx, fy: rectified focal lengths in px.
+        cx, cy: left principal point in px.
+        cx_right: right principal point (x) in px; ``cx_right - cx`` is Middlebury's ``doffs``.
+        baseline_m: distance between the optical centres in metres.
+    """
+
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    cx_right: float
+    baseline_m: float
+
+    @property
+    def doffs_px(self) -> float:
+        """``cx_right - cx`` in px: the disparity offset of a point at infinity."""
+        return self.cx_right - self.cx
+
+    @property
+    def K(self) -> np.ndarray:  # noqa: N802 - the usual name of the matrix
+        """(3, 3) float64 intrinsic matrix of the rectified left camera."""
+        return np.array(
+            [[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]], dtype=np.float64
+        )
+
+    def depth_m(self, disparity_px: float) -> float:
+        """Depth in metres of a disparity in px (``inf`` when the shifted disparity is <= 0)."""
+        shifted = disparity_px + self.doffs_px
+        return self.fx * self.baseline_m / shifted if shifted > 0 else math.inf
+
+    def disparity_px(self, depth_m: float) -> float:
+        """Disparity in px of a point at ``depth_m`` metres (inverse of :meth:`depth_m`)."""
+        return self.fx * self.baseline_m / depth_m - self.doffs_px
+
+    def to_dict(self) -> dict[str, Any]:
+        """The ``rig.yaml`` mapping of this rig."""
+        return {
+            "width": int(self.width),
+            "height": int(self.height),
+            "fx": float(self.fx),
+            "fy": float(self.fy),
+            "cx": float(self.cx),
+            "cy": float(self.cy),
+            "cx_right": float(self.cx_right),
+            "baseline_m": float(self.baseline_m),
+        }
+
+
+@dataclass(frozen=True)
+class UnrectifiedRig:
+    """A raw stereo pair (CONTRACTS.md §1, ``rectified: false``).
+
+    Attributes:
+        width, height: image size in px.
+        K_left, K_right: (3, 3) float64 intrinsic matrices.
+        dist_left, dist_right: (5,) float64 distortion ``k1, k2, p1, p2, k3``.
+        R: (3, 3) rotation of the right camera w.r.t. the left (OpenCV ``stereoCalibrate``).
+        T: (3,) translation in metres, same convention (``x_right = R @ x_left + T``).
+    """
+
+    width: int
+    height: int
+    K_left: np.ndarray
+    dist_left: np.ndarray
+    K_right: np.ndarray
+    dist_right: np.ndarray
+    R: np.ndarray
+    T: np.ndarray
+
+    @property
+    def baseline_m(self) -> float:
+        """Distance between the optical centres in metres."""
+        return float(np.linalg.norm(self.T))
+
+    def to_dict(self) -> dict[str, Any]:
+        """The ``rig.yaml`` mapping of this rig."""
+        return {
+            "rectified": False,
+            "width": int(self.width),
+            "height": int(self.height),
+            "left": {"K": self.K_left.tolist(), "dist": self.dist_left.tolist()},
+            "right": {"K": self.K_right.tolist(), "dist": self.dist_right.tolist()},
+            "R": self.R.tolist(),
+            "T": self.T.tolist(),
+        }
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, UnrectifiedRig):
+            return NotImplemented
+        return (self.width, self.height) == (other.width, other.height) and all(
+            np.array_equal(a, b)
+            for a, b in zip(
+                (self.K_left, self.dist_left, self.K_right, self.dist_right, self.R, self.T),
+                (other.K_left, other.dist_left, other.K_right, other.dist_right, other.R, other.T),
+                strict=True,
+            )
+        )
+
+    __hash__ = None  # type: ignore[assignment]  # arrays are mutable
+
+
+Rig = StereoRig | UnrectifiedRig
+
+
+# --------------------------------------------------------------------------- parsing
+
+
+def _number(path: Path, field: str, value: Any, *, positive: bool = False) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise InputError(path, field, f"must be a number (got {value!r})")
+    out = float(value)
+    if not math.isfinite(out):
+        raise InputError(path, field, f"must be finite (got {value!r})")
+    if positive and out <= 0:
+        raise InputError(path, field, f"must be > 0 (got {value!r})")
+    return out
+
+
+def _size(path: Path, data: dict[str, Any], field: str) -> int:
+    if field not in data:
+        raise InputError(path, field, "missing")
+    value = data[field]
+    if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+        raise InputError(path, field, f"must be a positive integer in px (got {value!r})")
+    return int(value)
+
+
+def _matrix(path: Path, field: str, value: Any, shape: tuple[int, ...]) -> np.ndarray:
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InputError(path, field, f"must be a numeric array of shape {shape}") from None
+    if arr.shape != shape:
+        raise InputError(path, field, f"must have shape {shape} (got {arr.shape})")
+    if not np.all(np.isfinite(arr)):
+        raise InputError(path, field, "must be finite (has NaN or inf)")
+    return arr
+
+
+def _intrinsics(path: Path, side: str, value: Any) -> tuple[np.ndarray, np.ndarray]:
+    if not isinstance(value, dict):
+        raise InputError(path, side, "must be a mapping with K and dist")
+    if "K" not in value:
+        raise InputError(path, f"{side}.K", "missing")
+    K = _matrix(path, f"{side}.K", value["K"], (3, 3))  # noqa: N806
+    if K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise InputError(path, f"{side}.K", f"focal lengths must be > 0 (got {K[0, 0]}, {K[1, 1]})")
+    if not (K[1, 0] == K[2, 0] == K[2, 1] == 0 and K[2, 2] == 1):
+        raise InputError(path, f"{side}.K", "must be upper triangular with K[2][2] = 1")
+    dist = np.asarray(value.get("dist", [0.0] * 5), dtype=np.float64).ravel()
+    if dist.size not in (4, 5, 8, 12, 14) or not np.all(np.isfinite(dist)):
+        raise InputError(path, f"{side}.dist", f"must be 5 finite numbers (got {dist.tolist()})")
+    return K, dist
+
+
+def rig_from_dict(data: Any, path: str | Path = RIG_FILENAME) -> Rig:
+    """Validate a parsed ``rig.yaml`` mapping and return the rig it describes.
+
+    Args:
+        data: the parsed YAML document.
+        path: the file it came from, used in error messages.
+
+    Raises:
+        InputError: naming ``path`` and the offending field.
+    """
+    path = Path(path)
+    if not isinstance(data, dict):
+        raise InputError(path, None, f"must be a YAML mapping (got {type(data).__name__})")
+    width, height = _size(path, data, "width"), _size(path, data, "height")
+    rectified = data.get("rectified", True)
+    if not isinstance(rectified, bool):
+        raise InputError(path, "rectified", f"must be true or false (got {rectified!r})")
+    if rectified:
+        for field in ("fx", "fy", "cx", "cy", "baseline_m"):
+            if field not in data:
+                raise InputError(path, field, "missing")
+        fx = _number(path, "fx", data["fx"], positive=True)
+        fy = _number(path, "fy", data["fy"], positive=True)
+        cx = _number(path, "cx", data["cx"])
+        cy = _number(path, "cy", data["cy"])
+        cx_right = _number(path, "cx_right", data.get("cx_right", cx))
+        baseline = _number(path, "baseline_m", data["baseline_m"], positive=True)
+        if baseline > 10:
+            raise InputError(path, "baseline_m", f"must be in metres (got {baseline}; mm?)")
+        return StereoRig(width, height, fx, fy, cx, cy, cx_right, baseline)
+    for field in ("left", "right", "R", "T"):
+        if field not in data:
+            raise InputError(path, field, "missing")
+    K_left, dist_left = _intrinsics(path, "left", data["left"])  # noqa: N806
+    K_right, dist_right = _intrinsics(path, "right", data["right"])  # noqa: N806
+    R = _matrix(path, "R", data["R"], (3, 3))  # noqa: N806
+    if not np.allclose(R @ R.T, np.eye(3), atol=1e-4) or np.linalg.det(R) < 0:
+        raise InputError(path, "R", "must be a rotation matrix (orthonormal, det = +1)")
+    T = _matrix(path, "T", np.asarray(data["T"], dtype=object).ravel().tolist(), (3,))  # noqa: N806
+    if not 0 < np.linalg.norm(T) <= 10:
+        raise InputError(path, "T", f"baseline |T| must be > 0 and in metres (got {np.linalg.norm(T)})")
+    return UnrectifiedRig(width, height, K_left, dist_left, K_right, dist_right, R, T)
+
+
+def load_rig(path: str | Path) -> Rig:
+    """Read and validate one ``rig.yaml``.
+
+    Raises:
+        InputError: the file is missing, not YAML, or a field is missing or absurd.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise InputError(path, None, "rig file not found") from None
+    except (OSError, UnicodeDecodeError) as err:
+        raise InputError(path, None, f"cannot read rig file ({err})") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as err:
+        raise InputError(path, None, f"not valid YAML ({err})") from None
+    return rig_from_dict(data, path)
+
+
+def save_rig(rig: Rig, path: str | Path) -> Path:
+    """Write ``rig`` as a ``rig.yaml`` (the inverse of :func:`load_rig`)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(yaml.safe_dump(rig.to_dict(), sort_keys=False), encoding="utf-8")
+    return path
+
+
+def find_rig_file(folder: str | Path, root: str | Path) -> Path:
+    """The nearest ``rig.yaml`` in ``folder`` or a parent folder, up to and including ``root``.
+
+    Raises:
+        InputError: no ``rig.yaml`` between ``folder`` and ``root``.
+    """
+    folder, root = Path(folder).resolve(), Path(root).resolve()
+    current = folder
+    while True:
+        candidate = current / RIG_FILENAME
+        if candidate.is_file():
+            return candidate
+        if current == root or current.parent == current:
+            break
+        current = current.parent
+    raise InputError(folder / RIG_FILENAME, None, f"no {RIG_FILENAME} in this folder or above it up to {root}")

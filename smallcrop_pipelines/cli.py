@@ -1,0 +1,285 @@
+"""The ``smallcrop`` command (CONTRACTS.md §7).
+
+Thin by design: ``run`` and ``demo`` drive Dagster (see :mod:`smallcrop_pipelines.runner`);
+``disparity`` and ``calibrate`` call the stereo package directly. Exit status 0 on success,
+non-zero with a one-line reason on stderr (naming the failing file or partition) otherwise.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+from smallcrop_pipelines.errors import InputError
+
+NOT_YET = {
+    # command -> the issue that will implement it (said plainly instead of faking a result)
+    ("simulate", "fruitlets"): "the fruitlet season simulator (issue 3)",
+    ("simulate", "sorghum"): "the sorghum panicle simulator (sorghum counting issue)",
+    ("run", "fruitlets"): "fruitlet sizing (issue 3); `smallcrop run stereo` runs the stereo stage",
+    ("run", "sorghum"): "sorghum seed counting; `smallcrop run stereo` runs the stereo stage",
+    ("run", "seed-scans"): "seed-scan counting (sorghum counting issue)",
+    ("run", "nbv"): "next-best-view planning (ch. 6 issue)",
+    ("run", "calipers"): "the growth model and caliper import (issue 3)",
+    ("report",): "the season report (issue 3)",
+}
+
+
+class CommandError(Exception):
+    """A failure to report as one line on stderr with a non-zero exit."""
+
+
+def _board(text: str) -> tuple[int, int]:
+    try:
+        cols, rows = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--board must be COLSxROWS, e.g. 9x6 (got {text!r})") from None
+    if cols < 2 or rows < 2:
+        raise argparse.ArgumentTypeError(f"--board needs at least 2x2 inner corners (got {text!r})")
+    return cols, rows
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="smallcrop", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    demo = sub.add_parser("demo", help="simulate a small season of every kind and run every pipeline")
+    demo.add_argument("--out", default="demo-out", help="output root (default: ./demo-out)")
+    demo.add_argument("--captures", type=int, default=4, help="number of simulated captures")
+    demo.add_argument("--seed", type=int, default=7)
+
+    simulate = sub.add_parser("simulate", help="write simulated data in the contract layout")
+    sim_sub = simulate.add_subparsers(dest="kind", required=True)
+    for kind, count in (("fruitlets", "--clusters"), ("sorghum", "--panicles")):
+        p = sim_sub.add_parser(kind)
+        p.add_argument("--out", required=True)
+        p.add_argument("--truth", required=True)
+        p.add_argument(count, type=int, default=None)
+        p.add_argument("--seed", type=int, default=0)
+        if kind == "fruitlets":
+            p.add_argument("--days", default=None)
+        else:
+            p.add_argument("--frames", type=int, default=None)
+    scene = sim_sub.add_parser("scene", help="a random plant scene (scene.yaml + meshes)")
+    scene.add_argument("--out", required=True)
+    scene.add_argument("--seed", type=int, default=0)
+    captures = sim_sub.add_parser("captures", help="a small generic capture root (demo data)")
+    captures.add_argument("--out", required=True)
+    captures.add_argument("--truth", required=True)
+    captures.add_argument("--captures", type=int, default=4)
+    captures.add_argument("--seed", type=int, default=0)
+
+    run = sub.add_parser("run", help="run a pipeline through Dagster")
+    run_sub = run.add_subparsers(dest="pipeline", required=True)
+    stereo = run_sub.add_parser("stereo", help="the stereo stage for every capture under ROOT")
+    stereo.add_argument("--captures", required=True)
+    stereo.add_argument("--out", required=True)
+    stereo.add_argument("--points", action="store_true", help="also store metric point clouds")
+    for name in ("fruitlets", "sorghum", "seed-scans"):
+        p = run_sub.add_parser(name)
+        p.add_argument("--captures", required=True)
+        p.add_argument("--out", required=True)
+    nbv = run_sub.add_parser("nbv")
+    nbv.add_argument("--scene", required=True)
+    nbv.add_argument("--out", required=True)
+    nbv.add_argument("--planner", choices=["fvp", "sm-fvp", "nag-fvp", "rvp"], default="fvp")
+    nbv.add_argument("--budget-s", type=float, default=120.0)
+    nbv.add_argument("--seed", type=int, default=0)
+    calipers = run_sub.add_parser("calipers")
+    calipers.add_argument("--csv", required=True)
+    calipers.add_argument("--out", required=True)
+
+    report = sub.add_parser("report", help="write OUT/report.html")
+    report.add_argument("--out", required=True)
+
+    disparity = sub.add_parser("disparity", help="one pair with the configured disparity backend")
+    disparity.add_argument("left")
+    disparity.add_argument("right")
+    disparity.add_argument("--rig", required=True)
+    disparity.add_argument("--out", required=True, help="FILE.npy: float32 (height, width), NaN = invalid")
+    disparity.add_argument("--backend", choices=["sgbm", "torchscript"], default="sgbm")
+    disparity.add_argument("--model", help="TorchScript file for --backend torchscript")
+    disparity.add_argument("--working-distance-m", type=float, default=None)
+
+    calibrate = sub.add_parser("calibrate", help="chessboard stereo pairs -> rig.yaml")
+    calibrate.add_argument("--pairs", required=True)
+    calibrate.add_argument("--board", required=True, type=_board, help="inner corners COLSxROWS, e.g. 9x6")
+    calibrate.add_argument("--square-mm", required=True, type=float)
+    calibrate.add_argument("--out", required=True)
+
+    ui = sub.add_parser("ui", help="open the Dagster UI on an output root (dagster dev)")
+    ui.add_argument("--out", required=True)
+    ui.add_argument("--captures", default=None, help="capture root (default: the one last run into OUT)")
+    ui.add_argument("--port", type=int, default=3000)
+    return parser
+
+
+# ----------------------------------------------------------------------------- commands
+
+
+def cmd_disparity(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from smallcrop_pipelines.capture.frames import check_pair, read_image
+    from smallcrop_pipelines.capture.rig import StereoRig, load_rig
+    from smallcrop_pipelines.resources.disparity import DISPARITY_BACKENDS
+    from smallcrop_pipelines.stereo.rectify import rectification_for, rectify_pair
+
+    rig = load_rig(args.rig)
+    left_path, right_path = Path(args.left), Path(args.right)
+    left, right = read_image(left_path), read_image(right_path)
+    check_pair(left, right, rig, left_path, right_path)
+    if not isinstance(rig, StereoRig):
+        rect = rectification_for(rig)
+        left, right = rectify_pair(left, right, rect)
+        rig = rect.rig
+        print("rectified the pair from the unrectified rig (the disparity is in rectified left-image pixels)")
+    config: dict = {}
+    if args.backend == "torchscript":
+        if not args.model:
+            raise CommandError("disparity: --backend torchscript needs --model FILE")
+        config["model_path"] = args.model
+    backend = DISPARITY_BACKENDS[args.backend](**config)
+    start = time.perf_counter()
+    kwargs = {} if args.working_distance_m is None else {"working_distance_m": args.working_distance_m}
+    disp = backend.compute(left, right, rig, **kwargs).astype(np.float32)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    np.save(out, disp)
+    valid = np.isfinite(disp)
+    print(
+        f"wrote {out}: {disp.shape[1]}×{disp.shape[0]} float32, {valid.mean():.1%} valid, "
+        f"{time.perf_counter() - start:.2f} s ({args.backend})"
+    )
+    return 0
+
+
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    from smallcrop_pipelines.capture.rig import save_rig
+    from smallcrop_pipelines.stereo.calibrate import calibrate_stereo
+
+    cols, rows = args.board
+    result = calibrate_stereo(args.pairs, cols, rows, args.square_mm)
+    for name, reason in result.skipped:
+        print(f"skipped pair {name}: {reason}")
+    path = save_rig(result.rig, args.out)
+    print(
+        f"wrote {path} from {len(result.used)} pair(s): RMS reprojection error {result.rms_px:.3f} px, "
+        f"baseline {result.rig.baseline_m * 1000:.1f} mm"
+    )
+    return 0
+
+
+def _print_summary(summary, out: Path) -> int:
+    print(
+        f"{len(summary.succeeded)} capture(s) processed, {len(summary.unchanged)} unchanged, "
+        f"{len(summary.failed)} failed, {len(summary.problems)} path(s) skipped"
+    )
+    for relpath, reason in summary.failed:
+        print(f"failed: {relpath}: {reason}", file=sys.stderr)
+    if summary.failed:
+        first, reason = summary.failed[0]
+        print(f"smallcrop: {len(summary.failed)} capture(s) failed; first: {first}: {reason}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def cmd_run_stereo(args: argparse.Namespace) -> int:
+    import dagster as dg
+
+    from smallcrop_pipelines.runner import run_captures
+
+    extra = [dg.AssetKey("point_clouds")] if args.points else []
+    summary = run_captures(args.captures, args.out, extra_assets=extra, env=os.environ.get("SMALLCROP_ENV", "local"))
+    return _print_summary(summary, Path(args.out))
+
+
+def cmd_simulate_scene(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from smallcrop_pipelines.sim.generate import random_plant_scene
+    from smallcrop_pipelines.sim.scene import save_scene
+
+    scene = random_plant_scene(np.random.default_rng(args.seed))
+    path = save_scene(scene, args.out)
+    print(f"wrote scene {path}")
+    return 0
+
+
+def cmd_simulate_captures(args: argparse.Namespace) -> int:
+    from smallcrop_pipelines.sim.generate import simulate_captures
+
+    written = simulate_captures(args.out, args.truth, n_captures=args.captures, seed=args.seed)
+    print(f"wrote {len(written)} capture(s) under {args.out} (truth in {args.truth})")
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from smallcrop_pipelines.runner import run_captures
+    from smallcrop_pipelines.sim.generate import simulate_captures
+
+    out = Path(args.out).resolve()
+    captures, truth = out / "sim" / "captures", out / "sim" / "truth"
+    start = time.perf_counter()
+    print(f"[demo] simulating {args.captures} stereo capture(s) (seed {args.seed}) into {captures}")
+    simulate_captures(captures, truth, n_captures=args.captures, seed=args.seed)
+    print(f"[demo] running the stereo pipeline through Dagster (instance: {out / '.dagster'})")
+    summary = run_captures(captures, out, env="sim", extra_assets=[])
+    status = _print_summary(summary, out)
+    print(f"[demo] finished in {time.perf_counter() - start:.0f} s")
+    print("[demo] pipelines run: stereo (rectified frames, disparities, stereo_frames, frame poses).")
+    print("[demo] not yet in the demo: fruitlet sizing, sorghum counting, next-best-view (their issues are open).")
+    print(f"[demo] tables: {out / 'smallcrop.duckdb'}   arrays: {out / 'smallcrop.zarr'}")
+    print(f"[demo] open the runs, logs and asset graph in the Dagster UI:  smallcrop ui --out {out}")
+    return status
+
+
+def cmd_ui(args: argparse.Namespace) -> int:
+    from smallcrop_pipelines.runner import instance_home, read_settings
+
+    out = Path(args.out).resolve()
+    settings = read_settings(out)
+    captures = args.captures or settings.get("captures")
+    if not captures:
+        raise CommandError(f"ui: no capture root known for {out}; pass --captures ROOT")
+    env = {
+        **os.environ,
+        "DAGSTER_HOME": str(instance_home(out)),
+        "SMALLCROP_CAPTURES": str(Path(captures).resolve()),
+        "SMALLCROP_OUT": str(out),
+        "SMALLCROP_ENV": settings.get("env", os.environ.get("SMALLCROP_ENV", "local")),
+    }
+    cmd = [
+        sys.executable, "-m", "dagster", "dev", "-m", "smallcrop_pipelines.definitions", "-p", str(args.port),
+    ]  # fmt: skip
+    print(f"starting the Dagster UI on http://127.0.0.1:{args.port} (Ctrl-C stops it)")
+    os.execvpe(cmd[0], cmd, env)
+    return 0  # pragma: no cover - exec does not return
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    key = tuple(v for v in (args.command, getattr(args, "kind", None) or getattr(args, "pipeline", None)) if v)
+    try:
+        if key in NOT_YET:
+            raise CommandError(f"{' '.join(key)}: not implemented yet: {NOT_YET[key]}")
+        handler = {
+            ("demo",): cmd_demo,
+            ("disparity",): cmd_disparity,
+            ("calibrate",): cmd_calibrate,
+            ("run", "stereo"): cmd_run_stereo,
+            ("simulate", "scene"): cmd_simulate_scene,
+            ("simulate", "captures"): cmd_simulate_captures,
+            ("ui",): cmd_ui,
+        }[key]
+        return handler(args)
+    except (InputError, CommandError, FileNotFoundError, ValueError) as err:
+        print(f"smallcrop: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,92 @@
+"""The Dagster code location: the one place where assets, resources, jobs, sensors and schedules are wired.
+
+``dagster dev`` (from the repository root, via ``workspace.yaml``) loads ``defs`` below. Paths
+come from the environment so that the UI, the daemon and the CLI see the same data:
+
+* ``SMALLCROP_CAPTURES`` — the capture root (CONTRACTS.md §3), default ``./captures``;
+* ``SMALLCROP_OUT`` — the output root (CONTRACTS.md §6), default ``./out``;
+* ``SMALLCROP_ENV`` — the resource preset in the top-level ``resources/`` folder, default ``local``.
+
+The CLI calls :func:`build_definitions` with explicit paths instead.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import dagster as dg
+import yaml
+
+from smallcrop_pipelines.assets.captures import CAPTURES, build_capture_sensor
+from smallcrop_pipelines.assets.stereo import STEREO_ASSETS, disparities, frame_poses, rectified_frames, stereo_frames
+from smallcrop_pipelines.resources.cameras import ReplayStereoCamera
+from smallcrop_pipelines.resources.disparity import DISPARITY_BACKENDS
+from smallcrop_pipelines.resources.stores import stores_for_out
+
+PRESETS_DIR = Path(os.environ.get("SMALLCROP_RESOURCES", Path(__file__).resolve().parents[1] / "resources"))
+# Used when the package is installed without the repository's resources/ folder.
+DEFAULT_PRESET: dict[str, Any] = {"camera": {"kind": "replay"}, "disparity": {"kind": "sgbm", "config": {}}}
+CAMERA_KINDS = {"replay": ReplayStereoCamera}
+
+stereo_job = dg.define_asset_job(
+    name="stereo",
+    selection=dg.AssetSelection.assets(rectified_frames, disparities, stereo_frames, frame_poses),
+    partitions_def=CAPTURES,
+    description="Per capture: rectified pair, disparity, the stereo_frames row and the frame pose.",
+)
+
+
+def load_preset(env: str) -> dict[str, Any]:
+    """The resource preset ``resources/<env>.yaml`` (or the built-in default for ``local``).
+
+    Raises:
+        ValueError: no such preset, naming the folder searched.
+    """
+    path = PRESETS_DIR / f"{env}.yaml"
+    if path.is_file():
+        data = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
+        if not isinstance(data, dict):
+            raise ValueError(f"{path}: must be a YAML mapping")
+        return data
+    if env == "local":
+        return DEFAULT_PRESET
+    available = sorted(p.stem for p in PRESETS_DIR.glob("*.yaml")) if PRESETS_DIR.is_dir() else []
+    raise ValueError(f"SMALLCROP_ENV={env!r}: no preset {path} (available: {', '.join(available) or 'none'})")
+
+
+def _choose(preset: dict[str, Any], name: str, kinds: dict[str, type], **extra: Any) -> dg.ConfigurableResource:
+    entry = preset.get(name) or {}
+    kind = entry.get("kind")
+    if kind not in kinds:
+        raise ValueError(f"resource preset: {name}.kind must be one of {sorted(kinds)} (got {kind!r})")
+    return kinds[kind](**{**(entry.get("config") or {}), **extra})
+
+
+def build_resources(captures: str | Path, out: str | Path, env: str = "local") -> dict[str, Any]:
+    """Resources for a capture root and output root, per the named preset."""
+    preset = load_preset(env)
+    return {
+        "camera": _choose(preset, "camera", CAMERA_KINDS, root=str(captures)),
+        "disparity": _choose(preset, "disparity", DISPARITY_BACKENDS),
+        **stores_for_out(out),
+    }
+
+
+def build_definitions(
+    captures: str | Path | None = None, out: str | Path | None = None, env: str | None = None
+) -> dg.Definitions:
+    """The whole code location for the given capture and output roots (env vars by default)."""
+    captures = captures or os.environ.get("SMALLCROP_CAPTURES", "captures")
+    out = out or os.environ.get("SMALLCROP_OUT", "out")
+    env = env or os.environ.get("SMALLCROP_ENV", "local")
+    return dg.Definitions(
+        assets=STEREO_ASSETS,
+        jobs=[stereo_job],
+        sensors=[build_capture_sensor(stereo_job)],
+        resources=build_resources(captures, out, env),
+    )
+
+
+defs = build_definitions()
