@@ -1,0 +1,291 @@
+"""Disparity search ranges and OpenCV semi-global block matching (SGBM).
+
+Disparity here is always ``d = x_left - x_right`` in px of the rectified *left* image, so a point
+at depth ``Z`` has ``d = fx * baseline_m / Z - (cx_right - cx)`` (CONTRACTS.md §1). Maps are
+float32 ``(H, W)`` with NaN where there is no valid match.
+
+The search range is the one free parameter that matters for close-range crop stereo: at
+``fx = 1750 px`` and a 6 cm baseline a fruitlet at 0.2 m has a disparity of 525 px, a panicle at
+0.3 m one of 350 px, so a fixed range cannot serve both. :func:`depth_range_m` turns one working
+distance into a depth band by a relative rule, and :func:`disparity_range_px` turns a depth band
+into OpenCV's ``(min_disparity, num_disparities)``.
+
+No Dagster here: the resource :mod:`smallcrop_pipelines.resources.disparity` wraps these functions.
+"""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+
+from smallcrop_pipelines.capture.rig import StereoRig
+
+#: Relative half-width of the depth band around the working distance (see :func:`depth_range_m`).
+DEPTH_TOLERANCE = 1.0 / 3.0
+
+#: Disparity margin (px) added at both ends of a range: SGBM cannot interpolate a sub-pixel
+#: disparity at the ends of its range, and a match exactly at an end is usually a clipped one.
+RANGE_MARGIN_PX = 1
+
+#: OpenCV's SGBM modes by name.
+SGBM_MODES = {
+    "3way": cv2.STEREO_SGBM_MODE_SGBM_3WAY,
+    "hh4": cv2.STEREO_SGBM_MODE_HH4,
+    "sgbm": cv2.STEREO_SGBM_MODE_SGBM,
+    "hh": cv2.STEREO_SGBM_MODE_HH,
+}
+
+#: Speckle filter: connected regions of one disparity (within ``_SPECKLE_RANGE`` px of the matched
+#: image) smaller than this many *full-resolution* px are set invalid (about 20 × 20 px).
+_SPECKLE_AREA_PX = 400
+_SPECKLE_RANGE = 2
+
+
+def depth_range_m(working_distance_m: float, depth_tolerance: float = DEPTH_TOLERANCE) -> tuple[float, float]:
+    """The depth band ``(near_m, far_m)`` of a capture taken at one working distance.
+
+    Rule: the scene of interest lies within ``±depth_tolerance`` (relative) of the working distance,
+    ``near = W (1 - depth_tolerance)``, ``far = W (1 + depth_tolerance)``. A relative band is the physical
+    choice because both the stand-off error of a hand-held or arm-held camera and the depth of
+    the target (a fruitlet cluster, a panicle seen from the side) grow with the distance it is
+    imaged from. With the default ``1/3``, a fruitlet capture at 0.2 m searches 0.133–0.267 m
+    and a panicle scan at 0.3 m searches 0.2–0.4 m; in disparity the band is
+    ``0.75 * fx * baseline / W`` px wide (394 px and 263 px for ``fx = 1750``, ``b = 0.06 m``).
+
+    Args:
+        working_distance_m: distance from the camera to the target in metres, > 0.
+        depth_tolerance: relative half-width of the band, in (0, 1).
+
+    Returns:
+        ``(near_m, far_m)`` in metres.
+
+    Raises:
+        ValueError: naming the argument that is not positive / not in (0, 1).
+    """
+    if (
+        isinstance(working_distance_m, bool)
+        or not isinstance(working_distance_m, int | float)
+        or not math.isfinite(working_distance_m)
+        or working_distance_m <= 0
+    ):
+        raise ValueError(f"working_distance_m must be a finite number > 0 m (got {working_distance_m!r})")
+    if isinstance(depth_tolerance, bool) or not (
+        isinstance(depth_tolerance, int | float) and 0 < depth_tolerance < 1
+    ):
+        raise ValueError(f"depth_tolerance must be in (0, 1) (got {depth_tolerance!r})")
+    near, far = working_distance_m * (1 - depth_tolerance), working_distance_m * (1 + depth_tolerance)
+    return float(near), float(far)
+
+
+def disparity_range_px(rig: StereoRig, near_m: float, far_m: float) -> tuple[int, int]:
+    """OpenCV's disparity search range covering every depth between ``near_m`` and ``far_m``.
+
+    Disparities are ``d(Z) = fx * baseline_m / Z - (cx_right - cx)``; the range runs from
+    ``floor(d(far)) - 1`` to at least ``ceil(d(near)) + 1`` (one px of margin each side, see
+    :data:`RANGE_MARGIN_PX`), rounded up to a multiple of 16 disparities as SGBM requires.
+
+    Args:
+        rig: the rectified rig.
+        near_m: nearest depth of interest in metres, > 0.
+        far_m: farthest depth in metres, > ``near_m`` (``math.inf`` allowed: the range then
+            reaches the disparity of a point at infinity, ``-(cx_right - cx)``).
+
+    Returns:
+        ``(min_disparity, num_disparities)`` in px: disparities ``min_disparity`` up to
+        ``min_disparity + num_disparities - 1`` are searched; ``num_disparities % 16 == 0``.
+
+    Raises:
+        ValueError: ``near_m``/``far_m`` not positive or not ordered, or ``near_m`` so close that
+            its disparity exceeds the image width (nothing there could be matched).
+    """
+    if not isinstance(rig, StereoRig):
+        raise ValueError(f"rig must be a rectified StereoRig (got {type(rig).__name__})")
+    if not (isinstance(near_m, int | float) and math.isfinite(near_m) and near_m > 0):
+        raise ValueError(f"near_m must be a finite number > 0 m (got {near_m!r})")
+    if not (isinstance(far_m, int | float) and far_m > near_m):
+        raise ValueError(f"far_m must be > near_m = {near_m} m (got {far_m!r})")
+    d_near = rig.disparity_px(near_m)
+    d_far = -rig.doffs_px if math.isinf(far_m) else rig.disparity_px(far_m)
+    if d_near >= rig.width:
+        raise ValueError(
+            f"near_m = {near_m} m gives a disparity of {d_near:.0f} px, not less than the image "
+            f"width ({rig.width} px): no point that close is seen by both cameras"
+        )
+    lo = math.floor(d_far) - RANGE_MARGIN_PX
+    hi = math.ceil(d_near) + RANGE_MARGIN_PX
+    num = 16 * math.ceil((hi - lo + 1) / 16)
+    return int(lo), int(num)
+
+
+def working_range_px(
+    rig: StereoRig, working_distance_m: float, depth_tolerance: float = DEPTH_TOLERANCE
+) -> tuple[int, int]:
+    """``disparity_range_px(rig, *depth_range_m(working_distance_m, depth_tolerance))``.
+
+    For ``fx = 1750 px``, ``baseline = 0.06 m``, ``cx_right = cx``: 0.2 m → ``(392, 400)``,
+    0.3 m → ``(261, 272)``.
+    """
+    return disparity_range_px(rig, *depth_range_m(working_distance_m, depth_tolerance))
+
+
+# --------------------------------------------------------------------------- matching
+
+
+def _check_image(name: str, image: object) -> np.ndarray:
+    if not isinstance(image, np.ndarray):
+        raise ValueError(f"{name} must be a numpy array (got {type(image).__name__})")
+    if image.dtype != np.uint8:
+        raise ValueError(f"{name} must be uint8 (got {image.dtype})")
+    if image.ndim == 3 and image.shape[2] == 1:
+        image = image[:, :, 0]
+    if not (image.ndim == 2 or (image.ndim == 3 and image.shape[2] == 3)):
+        raise ValueError(f"{name} must be (H, W) grey or (H, W, 3) RGB (got shape {image.shape})")
+    return image
+
+
+def _check_int(name: str, value: object, *, minimum: int | None = None) -> int:
+    if isinstance(value, bool) or not isinstance(value, int | np.integer):
+        raise ValueError(f"{name} must be an integer (got {value!r})")
+    if minimum is not None and value < minimum:
+        raise ValueError(f"{name} must be >= {minimum} (got {value})")
+    return int(value)
+
+
+def sgbm_disparity(
+    left: np.ndarray,
+    right: np.ndarray,
+    *,
+    min_disparity_px: int,
+    num_disparities: int,
+    block_size_px: int = 5,
+    downscale: int = 2,
+    mode: str = "3way",
+    uniqueness_ratio: int = 10,
+    full_width: bool = True,
+) -> np.ndarray:
+    """Left-image disparity of a rectified pair by OpenCV's semi-global block matching.
+
+    The pair is matched at ``1/downscale`` of its resolution (``cv2.INTER_AREA``), the
+    disparities are multiplied by the exact width ratio and bilinearly upsampled back to
+    ``(H, W)`` (an invalid pixel makes its upsampled neighbours invalid, never a blend).
+
+    Defaults, chosen from measurements on the 2-core development machine (OpenCV 5.1, 2
+    threads): ``benchmarks/stereo_sgbm.py`` (1440 × 1080 RGB synthetic slanted plane, fruitlet
+    range 0.2 m = 400 disparities) and Middlebury 2014 Motorcycle at quarter size (bad-2.0 on
+    non-occluded pixels, invalid counted as bad; ``tests/resources/test_disparity.py``):
+
+    * ``downscale=2``: 0.15–0.18 s for the fruitlet range (0.09–0.13 s at 0.3 m), against
+      0.3–0.6 s at full resolution without ``full_width`` and 0.9–1.9 s with it, over the
+      0.6 s budget (ranges: repeated runs on a shared machine). Median error on the plane is
+      0.18 px (0.08 px at full resolution), under 0.05 % of depth at 525 px: at 1/2 resolution
+      OpenCV's 1/16 px sub-pixel step is still 1/8 px of the full image, and a 5 mm fruitlet at
+      0.2 m is 22 px across. Use ``downscale=1`` for small images or thin structures (on
+      Middlebury quarter size, 741 px wide, bad-2.0 is 6.5 % at 1 and 9.5 % at 2).
+    * ``mode="3way"`` (``MODE_SGBM_3WAY``): parallel over ``cv2.getNumThreads()`` threads and
+      the fastest (half resolution, grey, fruitlet range, no ``full_width``: 0.04 s vs 0.12 s
+      ``"sgbm"`` and 0.18 s ``"hh4"``); on Middlebury all four modes are within 0.5 points of
+      bad-2.0 of each other.
+      OpenCV's thread count is process-global and is left alone here.
+    * ``block_size_px=5``, ``P1 = 8·cn·b²``, ``P2 = 32·cn·b²`` (OpenCV's recommended
+      smoothness penalties for ``cn`` channels), ``uniqueness_ratio=10``, left-right check
+      ``disp12MaxDiff = 1``, speckle filter removing regions under 400 full-resolution px.
+      Block size 3 is 0.2 points better on (richly textured) Middlebury; 5 is kept as the more
+      conservative choice for weakly textured fruit skin (not measured here).
+    * ``full_width=True``: OpenCV leaves the left ``min_disparity + num_disparities`` columns
+      invalid (their whole search range does not fit in the right image), which at close range
+      is a third of the image although most of it is seen by both cameras. Both images are
+      padded on the left by that many columns with a mirrored border, so those columns are
+      matched too; a pixel whose true match lies outside the right image then mostly fails the
+      uniqueness and left-right checks (0.4–0.9 % stay valid on the benchmark plane; a
+      replicated border would keep most of them, extrapolated). On Middlebury this halves
+      bad-2.0 (14.3 % → 6.5 %) at equal accuracy of the valid pixels (3.7 % → 3.6 %), for
+      about (W + D) / W the time.
+
+    Colour (RGB) and grey inputs are both accepted; colour uses all three channels in the
+    matching cost (bad-2.0 6.5 % vs 6.8 % grey on Middlebury, 1.2–1.7× the time).
+
+    Args:
+        left, right: rectified (H, W) grey or (H, W, 3) RGB uint8 images of the same shape.
+        min_disparity_px: smallest disparity searched, in full-resolution px (may be < 0).
+        num_disparities: number of disparities searched, a positive multiple of 16
+            (:func:`disparity_range_px` gives both).
+        block_size_px: odd matching block size in px of the matched image, 1–11.
+        downscale: integer factor ≥ 1 at which to match (1 = full resolution).
+        mode: ``"3way"``, ``"hh4"``, ``"sgbm"`` or ``"hh"`` (see :data:`SGBM_MODES`).
+        uniqueness_ratio: percent margin by which the best cost must beat the second best.
+        full_width: also match the left band OpenCV leaves out (see above).
+
+    Returns:
+        (H, W) float32 disparity in px of the full-resolution left image, NaN where invalid:
+        OpenCV's invalid value, and any value outside
+        ``[min_disparity_px, min_disparity_px + num_disparities - 1]``.
+
+    Raises:
+        ValueError: naming the argument: non-uint8 or non-image arrays, left/right shapes
+            differ, ``num_disparities`` not a positive multiple of 16, ``min_disparity_px`` not
+            within ± the image width, even or out-of-range ``block_size_px``, ``downscale < 1``,
+            unknown ``mode``.
+    """
+    left = _check_image("left", left)
+    right = _check_image("right", right)
+    if left.shape != right.shape:
+        raise ValueError(f"right has shape {right.shape}, left has {left.shape}: they must match")
+    min_d = _check_int("min_disparity_px", min_disparity_px)
+    num_d = _check_int("num_disparities", num_disparities, minimum=16)
+    if num_d % 16:
+        raise ValueError(f"num_disparities must be a positive multiple of 16 (got {num_d})")
+    block = _check_int("block_size_px", block_size_px, minimum=1)
+    if block % 2 == 0 or block > 11:
+        raise ValueError(f"block_size_px must be odd and in 1..11 (got {block})")
+    scale = _check_int("downscale", downscale, minimum=1)
+    if mode not in SGBM_MODES:
+        raise ValueError(f"mode must be one of {sorted(SGBM_MODES)} (got {mode!r})")
+    uniqueness = _check_int("uniqueness_ratio", uniqueness_ratio, minimum=0)
+
+    height, width = left.shape[:2]
+    max_d = min_d + num_d - 1
+    if not -width < min_d < width:
+        raise ValueError(
+            f"min_disparity_px must be within ±(image width {width} px) (got {min_d}): no pixel "
+            "could be matched"
+        )
+    if scale > 1:
+        size = (max(1, round(width / scale)), max(1, round(height / scale)))
+        small_l = cv2.resize(left, size, interpolation=cv2.INTER_AREA)
+        small_r = cv2.resize(right, size, interpolation=cv2.INTER_AREA)
+    else:
+        size = (width, height)
+        small_l, small_r = left, right
+    sx = width / size[0]  # exact factor between full-resolution and matched disparities
+    lo = max(math.floor(min_d / sx), 1 - size[0])  # OpenCV needs minDisparity > -width
+    num = 16 * math.ceil((math.ceil(max_d / sx) - lo + 1) / 16)
+
+    pad = max(0, lo + num) if full_width else 0
+    if pad:
+        small_l = cv2.copyMakeBorder(small_l, 0, 0, pad, 0, cv2.BORDER_REFLECT)
+        small_r = cv2.copyMakeBorder(small_r, 0, 0, pad, 0, cv2.BORDER_REFLECT)
+
+    channels = 1 if small_l.ndim == 2 else 3
+    matcher = cv2.StereoSGBM_create(
+        minDisparity=lo,
+        numDisparities=num,
+        blockSize=block,
+        P1=8 * channels * block * block,
+        P2=32 * channels * block * block,
+        disp12MaxDiff=1,
+        preFilterCap=63,
+        uniquenessRatio=uniqueness,
+        speckleWindowSize=max(1, round(_SPECKLE_AREA_PX / (sx * sx))),
+        speckleRange=_SPECKLE_RANGE,
+        mode=SGBM_MODES[mode],
+    )
+    raw = matcher.compute(small_l, small_r)[:, pad:]
+    disp = raw.astype(np.float32) * np.float32(1.0 / 16.0)
+    disp[raw < lo * 16] = np.nan  # OpenCV marks invalid pixels with (minDisparity - 1) * 16
+    if scale > 1:
+        disp = cv2.resize(disp * np.float32(sx), (width, height), interpolation=cv2.INTER_LINEAR)
+    with np.errstate(invalid="ignore"):
+        disp[(disp < min_d) | (disp > max_d)] = np.nan
+    return disp

@@ -1,0 +1,443 @@
+"""Table store: the result tables (CONTRACTS.md §6) in one DuckDB file, ``OUT/smallcrop.duckdb``.
+
+A partition's rows are replaced in one transaction (create/extend the table, delete the rows
+matching the partition key, insert the new rows): re-materialising replaces, never duplicates,
+and a failure anywhere rolls everything back and leaves the old rows.
+
+Concurrency: DuckDB lets one process open a file for writing, or any number of processes open it
+read-only, but not both at once. So every call here opens its own connection and closes it
+before returning; writers are serialised by the Dagster concurrency pool ``duckdb_writer``, not by
+locks in this module. A connection that finds the file locked by another process (a writer, or a
+reader while we want to write) is retried for up to ``lock_timeout_s`` and then fails with
+:class:`StoreLockedError`, which says so.
+
+Tables need a local file for now: DuckDB cannot write a database file on an object store. (Many
+machines writing to one shared store would land rows as Parquet per partition and query them
+with DuckDB — not built yet.)
+
+Types: registered tables (:data:`~smallcrop_pipelines.storage.schema.TABLES`) are created with
+their registered types; other tables and extra columns take the type DuckDB infers from the
+first rows that bring them. ``TIMESTAMP`` holds UTC (every connection runs with
+``TimeZone = 'UTC'``; time-zone-aware pandas timestamps are converted to UTC). On read (DuckDB
+2.0 with pandas 3), ``DATE`` and ``TIMESTAMP`` come back as ``datetime64[us]``, ``INTEGER`` as
+``int32`` and ``BOOLEAN`` as ``bool`` (the nullable ``Int32`` / ``boolean`` dtypes when the
+result holds NULLs), ``TEXT`` as ``str`` (``object`` in an empty result).
+
+Values are checked before anything is written (:func:`~smallcrop_pipelines.storage.schema.
+column_problem`): text into a number column, non-integral floats into an integer column, strings
+into a ``DATE`` and the like are refused with a ``ValueError`` naming table and column, instead
+of being cast (DuckDB would round 1.5 to 2).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Iterator, Mapping, Sequence
+from contextlib import contextmanager
+from pathlib import Path
+
+import duckdb
+import pandas as pd
+from upath import UPath
+
+from smallcrop_pipelines.storage.schema import (
+    TABLES,
+    as_sql_value,
+    check_identifier,
+    column_problem,
+    validate_rows,
+)
+
+_ROWS_VIEW = "_smallcrop_rows"
+_STAGE = "_smallcrop_stage"
+_LOCAL_PROTOCOLS = ("", "file", "local")
+
+
+class StoreLockedError(RuntimeError):
+    """The DuckDB file stayed locked by another process for longer than ``lock_timeout_s``."""
+
+
+def _q(name: str) -> str:
+    """Quote an identifier (already checked to be ``[A-Za-z_][A-Za-z0-9_]*``)."""
+    return f'"{name}"'
+
+
+class TableStore:
+    """Result tables in one local DuckDB file.
+
+    Args:
+        path: the database file (``"OUT/smallcrop.duckdb"``, a :class:`~pathlib.Path` or a
+            ``file://`` URL). It and its folder are created on the first write.
+        lock_timeout_s: how long to keep retrying while another process holds the file.
+
+    Raises:
+        ValueError: ``path`` is not a local file (``s3://...``, ``memory://...``, ``:memory:``):
+            tables need a local file for now.
+    """
+
+    def __init__(self, path: str | os.PathLike[str], *, lock_timeout_s: float = 10.0) -> None:
+        if not isinstance(path, str | os.PathLike) or not str(path):
+            raise ValueError(f"path must be a local DuckDB file path (got {path!r})")
+        text = os.fspath(path)
+        upath = UPath(text) if text != ":memory:" else None
+        if upath is None or upath.protocol not in _LOCAL_PROTOCOLS:
+            raise ValueError(
+                f"path must be a local file for the DuckDB tables (got {text!r}); tables on object "
+                "storage or in memory are not supported yet — give a local path such as "
+                "OUT/smallcrop.duckdb"
+            )
+        if lock_timeout_s < 0:
+            raise ValueError(f"lock_timeout_s must be >= 0 (got {lock_timeout_s})")
+        self.path = Path(upath.path).absolute()
+        self.lock_timeout_s = float(lock_timeout_s)
+
+    def __repr__(self) -> str:
+        return f"TableStore({str(self.path)!r})"
+
+    # ----------------------------------------------------------------------------- connections
+
+    @contextmanager
+    def _connect(self, *, read_only: bool) -> Iterator[duckdb.DuckDBPyConnection]:
+        """One connection for one operation, closed afterwards; retried while the file is locked."""
+        if not read_only:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+        deadline = time.monotonic() + self.lock_timeout_s
+        delay_s = 0.02
+        while True:
+            try:
+                con = duckdb.connect(str(self.path), read_only=read_only)
+                break
+            except duckdb.IOException as err:
+                if "lock" not in str(err).lower():
+                    raise
+                remaining_s = deadline - time.monotonic()
+                if remaining_s <= 0:
+                    raise StoreLockedError(
+                        f"{self.path}: DuckDB file is locked by another process for more than "
+                        f"{self.lock_timeout_s:g} s ({err}). Only one process may write at a time: run "
+                        "writers in the Dagster concurrency pool 'duckdb_writer', and close other "
+                        "connections (e.g. a DuckDB shell) to this file."
+                    ) from err
+                time.sleep(min(delay_s, remaining_s))
+                delay_s = min(2 * delay_s, 0.5)
+        try:
+            _run(con, "SET TimeZone = 'UTC'")
+            yield con
+        finally:
+            con.close()
+
+    @contextmanager
+    def _reader(self) -> Iterator[duckdb.DuckDBPyConnection]:
+        """A read-only connection in which every registered table exists: those not written yet
+        are empty temporary tables with the registered columns (in memory when there is no file)."""
+        if self.path.exists():
+            context = self._connect(read_only=True)
+        else:
+            context = _memory_connection()
+        with context as con:
+            existing = set(_main_tables(con))
+            for name, columns in TABLES.items():
+                if name not in existing:
+                    ddl = ", ".join(f"{_q(c)} {t}" for c, t in columns.items())
+                    _run(con, f"CREATE TEMP TABLE {_q(name)} ({ddl})")
+            yield con
+
+    # ----------------------------------------------------------------------------- writing
+
+    def replace_partition(self, table: str, rows: pd.DataFrame, key: Mapping[str, object]) -> int:
+        """Replace the rows of one partition of ``table`` by ``rows``, in one transaction.
+
+        In that transaction: create the table if missing (registered types, else inferred from
+        ``rows``); add, as nullable columns, the registered columns an older table lacks and the
+        columns of ``rows`` the table lacks; delete the rows whose ``key`` columns equal ``key``
+        (NULL-safe: a ``None`` key value matches NULL); insert ``rows``. Any error rolls it all back.
+
+        Args:
+            table: table name, ``[A-Za-z_][A-Za-z0-9_]*``.
+            rows: the partition's rows; column names are identifiers. For a registered table every
+                required column must be there (see :func:`~smallcrop_pipelines.storage.schema.
+                validate_rows`) — unless ``rows`` has no rows, which deletes the partition.
+            key: ``{column: value}``, at least one column; every row must carry exactly these
+                values (e.g. ``{"capture": "2021-05-18__a1b2"}``).
+
+        Returns:
+            The number of rows inserted.
+
+        Raises:
+            ValueError: a bad name; a row that does not match ``key`` (naming the column); a
+                missing required column or a value that does not fit its column's type (naming
+                the table and column). The table is unchanged then.
+            StoreLockedError: another process kept the file locked.
+        """
+        check_identifier(table, "table")
+        if not isinstance(rows, pd.DataFrame):
+            raise ValueError(f"rows must be a pandas DataFrame (got {type(rows).__name__})")
+        key = _check_key(key)
+        if len(rows) == 0:
+            self._delete(table, key)
+            return 0
+        _check_columns(rows)
+        for column in key:
+            if column not in rows.columns:
+                raise ValueError(f"table {table!r}: rows lack the key column {column!r}")
+        if table in TABLES:
+            validate_rows(table, rows)
+        with self._connect(read_only=False) as con:
+            _run(con, "BEGIN TRANSACTION")
+            try:
+                inserted = _replace(con, table, rows, key)
+                _run(con, "COMMIT")
+            except BaseException:
+                _run(con, "ROLLBACK")
+                raise
+        return inserted
+
+    def delete_partition(self, table: str, key: Mapping[str, object]) -> int:
+        """Delete the rows of one partition (``key`` as in :meth:`replace_partition`).
+
+        Returns:
+            The number of rows deleted (0 when the table or the file does not exist).
+        """
+        check_identifier(table, "table")
+        return self._delete(table, _check_key(key))
+
+    def _delete(self, table: str, key: dict[str, object]) -> int:
+        if not self.path.exists():
+            return 0
+        with self._connect(read_only=False) as con:
+            columns = _table_columns(con, table)
+            if columns is None:
+                return 0
+            where, params = _key_clause(table, key, columns)
+            _run(con, "BEGIN TRANSACTION")
+            try:
+                deleted = _run(con, f"DELETE FROM {_q(table)} WHERE {where}", params)[0][0]
+                _run(con, "COMMIT")
+            except BaseException:
+                _run(con, "ROLLBACK")
+                raise
+        return int(deleted)
+
+    # ----------------------------------------------------------------------------- reading
+
+    def read(self, table: str, where: Mapping[str, object] | None = None) -> pd.DataFrame:
+        """Rows of ``table`` (all, or those whose ``where`` columns equal the given values, NULL-safe).
+
+        Opens the file read-only. A registered table that does not exist yet (or no file at all)
+        reads as an empty frame with the registered columns; an unknown table as an empty frame
+        without columns. Row order is not defined.
+
+        Raises:
+            ValueError: a bad name, or a ``where`` column the table does not have.
+            StoreLockedError: a writer kept the file locked.
+        """
+        check_identifier(table, "table")
+        conditions = _check_key(where, argument="where", allow_empty=True)
+        with self._reader() as con:
+            columns = _table_columns(con, table, schema="any")
+            if columns is None:
+                return pd.DataFrame()
+            sql = f"SELECT * FROM {_q(table)}"
+            params: list[object] = []
+            if conditions:
+                clause, params = _key_clause(table, conditions, columns, argument="where")
+                sql += f" WHERE {clause}"
+            return con.execute(sql, params).df()
+
+    def query(self, sql: str, params: Sequence[object] | Mapping[str, object] | None = None) -> pd.DataFrame:
+        """Run one read-only SQL query (``?`` or ``$name`` parameters) and return its result.
+
+        Registered tables not written yet are there, empty, with their registered columns, so a
+        query over them returns an empty frame with the right columns. Writes fail (read-only).
+
+        Raises:
+            duckdb.Error: the query is invalid or names an unknown table.
+            StoreLockedError: a writer kept the file locked.
+        """
+        if not isinstance(sql, str) or not sql.strip():
+            raise ValueError(f"sql must be a non-empty string (got {sql!r})")
+        with self._reader() as con:
+            return con.execute(sql, params if params is not None else []).df()
+
+    def tables(self) -> list[str]:
+        """Names of the tables in the file, sorted ([] when there is no file yet)."""
+        if not self.path.exists():
+            return []
+        with self._connect(read_only=True) as con:
+            return sorted(_main_tables(con))
+
+    def row_counts(self) -> dict[str, int]:
+        """``{table: number of rows}`` for every table in the file (for materialisation metadata)."""
+        if not self.path.exists():
+            return {}
+        with self._connect(read_only=True) as con:
+            return {
+                name: int(_run(con, f"SELECT count(*) FROM {_q(name)}")[0][0])
+                for name in sorted(_main_tables(con))
+            }
+
+    def columns(self, table: str) -> dict[str, str]:
+        """``{column: DuckDB type}`` of a table as stored (registered columns when not written yet;
+        ``{}`` for an unknown table)."""
+        check_identifier(table, "table")
+        with self._reader() as con:
+            return _table_columns(con, table, schema="any") or {}
+
+
+# --------------------------------------------------------------------------------- helpers
+
+
+def _run(con: duckdb.DuckDBPyConnection, sql: str, params: Sequence[object] | None = None) -> list[tuple]:
+    """Execute one statement and fetch its whole result (DuckDB >= 2 refuses other work on a
+    connection while a result is unfinished)."""
+    return con.execute(sql, params if params is not None else []).fetchall()
+
+
+@contextmanager
+def _memory_connection() -> Iterator[duckdb.DuckDBPyConnection]:
+    con = duckdb.connect(":memory:")
+    try:
+        _run(con, "SET TimeZone = 'UTC'")
+        yield con
+    finally:
+        con.close()
+
+
+def _main_tables(con: duckdb.DuckDBPyConnection) -> list[str]:
+    rows = _run(
+        con,
+        "SELECT table_name FROM duckdb_tables() WHERE database_name = current_database() "
+        "AND schema_name = 'main' AND NOT temporary",
+    )
+    return [r[0] for r in rows]
+
+
+def _table_columns(
+    con: duckdb.DuckDBPyConnection, table: str, *, schema: str = "main"
+) -> dict[str, str] | None:
+    """``{column: type}`` in column order, or ``None`` when the table does not exist.
+
+    ``schema="main"``: the persistent table only; ``"any"``: else the empty temporary stand-in.
+    """
+    rows = _run(
+        con,
+        "SELECT column_name, data_type, database_name = 'temp' AS temporary FROM duckdb_columns() "
+        "WHERE table_name = ? AND ((database_name = current_database() AND schema_name = 'main') "
+        "OR database_name = 'temp') ORDER BY temporary, column_index",
+        [table],
+    )
+    rows = [r for r in rows if r[2] == rows[0][2]] if rows else []
+    if not rows or (rows[0][2] and schema == "main"):
+        return None
+    return {name: dtype for name, dtype, _temporary in rows}
+
+
+def _check_columns(rows: pd.DataFrame) -> None:
+    seen: set[str] = set()
+    for column in rows.columns:
+        check_identifier(column, "rows column")
+        if column.lower() in seen:
+            raise ValueError(f"rows column {column!r} appears twice (names are case-insensitive)")
+        seen.add(column.lower())
+
+
+def _check_key(
+    key: Mapping[str, object] | None, *, argument: str = "key", allow_empty: bool = False
+) -> dict[str, object]:
+    if key is None and allow_empty:
+        return {}
+    if not isinstance(key, Mapping):
+        raise ValueError(f"{argument} must be a dict of column -> value (got {type(key).__name__})")
+    if not key and not allow_empty:
+        raise ValueError(f"{argument} must name at least one column (an empty key would match every row)")
+    checked: dict[str, object] = {}
+    for column, value in key.items():
+        check_identifier(column, f"{argument} column")
+        try:
+            checked[column] = as_sql_value(value)
+        except ValueError as err:
+            raise ValueError(f"{argument}[{column!r}]: {err}") from None
+    return checked
+
+
+def _lookup(columns: Mapping[str, str], name: str) -> str | None:
+    """The stored column matching ``name`` (DuckDB names are case-insensitive)."""
+    for column in columns:
+        if column.lower() == name.lower():
+            return column
+    return None
+
+
+def _key_clause(
+    table: str, key: Mapping[str, object], columns: Mapping[str, str], *, argument: str = "key"
+) -> tuple[str, list[object]]:
+    """``"a" IS NOT DISTINCT FROM CAST(? AS T) AND ...`` and its parameters."""
+    parts: list[str] = []
+    params: list[object] = []
+    for name, value in key.items():
+        column = _lookup(columns, name)
+        if column is None:
+            raise ValueError(f"table {table!r} has no column {name!r} (named in {argument})")
+        parts.append(f"{_q(column)} IS NOT DISTINCT FROM CAST(? AS {columns[column]})")
+        params.append(value)
+    return " AND ".join(parts), params
+
+
+def _inferred_types(con: duckdb.DuckDBPyConnection) -> dict[str, str]:
+    """DuckDB's types for the registered rows (an all-NULL column becomes TEXT)."""
+    described = _run(con, f"DESCRIBE SELECT * FROM {_ROWS_VIEW}")
+    return {name: ("VARCHAR" if dtype.strip('"') == "NULL" else dtype) for name, dtype, *_ in described}
+
+
+def _replace(con: duckdb.DuckDBPyConnection, table: str, rows: pd.DataFrame, key: dict[str, object]) -> int:
+    """The body of :meth:`TableStore.replace_partition`, inside an open transaction."""
+    con.register(_ROWS_VIEW, rows)
+    try:
+        inferred = _inferred_types(con)
+        registered = TABLES.get(table, {})
+        columns = _table_columns(con, table)
+        if columns is None:
+            columns = dict(registered)
+            for name in rows.columns:
+                if _lookup(columns, name) is None:
+                    columns[name] = inferred[name]
+            ddl = ", ".join(f"{_q(c)} {t}" for c, t in columns.items())
+            _run(con, f"CREATE TABLE {_q(table)} ({ddl})")
+        else:
+            wanted = {**registered, **{n: inferred[n] for n in rows.columns if n not in registered}}
+            for name, dtype in wanted.items():
+                if _lookup(columns, name) is None:
+                    _run(con, f"ALTER TABLE {_q(table)} ADD COLUMN {_q(name)} {dtype}")
+                    columns[name] = dtype
+        targets = {name: _lookup(columns, name) for name in rows.columns}
+        for name, column in targets.items():
+            problem = column_problem(columns[column], rows[name])
+            if problem:
+                raise ValueError(f"table {table!r}: column {name!r} {problem}")
+        select = ", ".join(f"CAST({_q(n)} AS {columns[c]}) AS {_q(c)}" for n, c in targets.items())
+        _run(con, f"CREATE TEMP TABLE {_STAGE} AS SELECT {select} FROM {_ROWS_VIEW}")
+        for name, value in key.items():
+            column = _lookup(columns, name)
+            clause, params = _key_clause(table, {name: value}, columns)
+            sample = f"any_value(CAST({_q(column)} AS VARCHAR))"
+            bad = _run(con, f"SELECT count(*), {sample} FROM {_STAGE} WHERE NOT ({clause})", params)[0]
+            if bad[0]:
+                raise ValueError(
+                    f"table {table!r}: {bad[0]} of {len(rows)} rows do not match key column {name!r} = "
+                    f"{value!r} (e.g. {bad[1]!r}); every row of a partition must carry its key"
+                )
+        clause, params = _key_clause(table, key, columns)
+        _run(con, f"DELETE FROM {_q(table)} WHERE {clause}", params)
+        inserted = _insert(con, table, list(targets.values()))
+        _run(con, f"DROP TABLE {_STAGE}")
+        return inserted
+    finally:
+        con.unregister(_ROWS_VIEW)
+
+
+def _insert(con: duckdb.DuckDBPyConnection, table: str, columns: list[str]) -> int:
+    """Insert the staged rows (a separate function so that tests can make it fail after DELETE)."""
+    names = ", ".join(_q(c) for c in columns)
+    result = _run(con, f"INSERT INTO {_q(table)} ({names}) SELECT {names} FROM {_STAGE}")[0]
+    return int(result[0])
