@@ -20,7 +20,13 @@ import dagster as dg
 import yaml
 
 from smallcrop_pipelines.assets.captures import CAPTURES, build_capture_sensor
-from smallcrop_pipelines.assets.stereo import STEREO_ASSETS, disparities, frame_poses, rectified_frames, stereo_frames
+from smallcrop_pipelines.assets.stereo import (
+    STEREO_ASSETS,
+    disparities,
+    frame_poses,
+    rectified_frames,
+    stereo_frames,
+)
 from smallcrop_pipelines.resources.cameras import ReplayStereoCamera
 from smallcrop_pipelines.resources.disparity import DISPARITY_BACKENDS
 from smallcrop_pipelines.resources.stores import stores_for_out

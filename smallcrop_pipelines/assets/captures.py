@@ -12,9 +12,9 @@ agree on what "new" and "changed" mean:
 * an unchanged capture runs nothing.
 """
 
-from __future__ import annotations
 
 import json
+import os
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,6 +28,7 @@ from smallcrop_pipelines.capture.layout import (
     capture_versions,
     discover_captures,
 )
+from smallcrop_pipelines.resources.cameras import ReplayStereoCamera
 
 CAPTURES = dg.DynamicPartitionsDefinition(name="captures")
 STEREO_SECTIONS = ("fruitlets", "sorghum")
@@ -127,24 +128,27 @@ def _problem_cursor(context: dg.SensorEvaluationContext) -> set[str]:
         return set()
 
 
-def build_capture_sensor(job: dg.UnresolvedAssetJobDefinition) -> dg.SensorDefinition:
+def build_capture_sensor(job) -> dg.SensorDefinition:
     """The sensor that watches the camera's capture root and registers each new capture.
 
     Each evaluation discovers the root, adds new captures as ``captures`` partitions (exactly
     once: a key already registered is never added again) and requests one run per capture with
     work to do, keyed by content so that a capture is never launched twice for the same files.
-    Layout problems are logged once each (remembered in the cursor).
+    Layout problems are logged once each (remembered in the cursor). The evaluation interval is
+    ``SMALLCROP_SENSOR_INTERVAL_S`` seconds (default 60): each evaluation hashes the capture files.
     """
 
     @dg.sensor(
         name="capture_sensor",
         job=job,
-        minimum_interval_seconds=60,
+        minimum_interval_seconds=int(os.environ.get("SMALLCROP_SENSOR_INTERVAL_S", "60")),
         default_status=dg.DefaultSensorStatus.RUNNING,
         description="Registers new captures under the capture root as partitions and runs them.",
     )
-    def capture_sensor(context: dg.SensorEvaluationContext, camera: dg.ConfigurableResource):
-        root = camera.capture_root()
+    def capture_sensor(context: dg.SensorEvaluationContext, camera: ReplayStereoCamera):
+        root = Path(camera.root)
+        if not root.is_dir():
+            return dg.SkipReason(f"capture root {root} does not exist (set SMALLCROP_CAPTURES)")
         plan = plan_capture_runs(context.instance, root)
         reported = _problem_cursor(context)
         for problem in plan.problems:

@@ -6,7 +6,6 @@ per-capture summary row lives in the DuckDB table ``stereo_frames``. Assets pass
 Dagster's IO managers: each reads what it needs from the stores, so nothing big is pickled.
 """
 
-from __future__ import annotations
 
 import dagster as dg
 import numpy as np
@@ -28,11 +27,12 @@ GROUP = "stereo"
 class StereoConfig(dg.Config):
     """Working distances per layout section, from which the disparity search range follows.
 
-    A hand-held fruitlet capture is taken at about 0.2–0.35 m, a panicle scan at about 0.3 m;
+    A hand-held fruitlet capture is taken at about 0.2–0.35 m (0.27 m ± 1/3 covers 0.18–0.36 m),
+    a panicle scan at about 0.3 m;
     the disparity backend derives its search range from the rig and this distance.
     """
 
-    fruitlets_working_distance_m: float = 0.25
+    fruitlets_working_distance_m: float = 0.27
     sorghum_working_distance_m: float = 0.3
 
     def working_distance_m(self, section: str) -> float:
@@ -65,7 +65,7 @@ def rectified_frames(
     hash of the images and rig file, so an unchanged capture is recognised as such.
     """
     key = context.partition_key
-    root = camera.capture_root()
+    root = camera.root
     ref = find_capture(root, key)
     timings: dict[str, float] = {}
     with timed(timings, "read_s"):
@@ -265,7 +265,7 @@ def frame_poses(
     from smallcrop_pipelines.capture.frames import POSE_FILENAME, read_pose
 
     key = context.partition_key
-    root = camera.capture_root()
+    root = camera.root
     ref = find_capture(root, key)
     pose_file = ref.folder(root) / POSE_FILENAME
     pose = read_pose(pose_file) if pose_file.is_file() else np.full((4, 4), np.nan)

@@ -18,6 +18,7 @@ capture has unchanged versions, so nothing re-runs; a changed ``pose.txt`` chang
 from __future__ import annotations
 
 import datetime as dt
+import functools
 import hashlib
 import re
 from dataclasses import dataclass
@@ -190,13 +191,23 @@ def find_capture(root: str | Path, key: str) -> CaptureRef:
     raise KeyError(f"partition {key!r}: no capture with this key under {root} (moved or deleted?)")
 
 
+@functools.lru_cache(maxsize=65536)
+def _hash_file(path: str, size: int, mtime_ns: int) -> bytes:
+    """SHA-256 of a file's bytes, memoised on (path, size, mtime) so a sensor that re-plans a
+    large season every minute reads only the files that changed."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(block)
+    return digest.digest()
+
+
 def _hash_files(paths: list[Path]) -> str:
     digest = hashlib.sha256()
     for path in paths:
+        stat = path.stat()
         digest.update(path.name.encode())
-        with path.open("rb") as fh:
-            for block in iter(lambda: fh.read(1 << 20), b""):
-                digest.update(block)
+        digest.update(_hash_file(str(path.resolve()), stat.st_size, stat.st_mtime_ns))
     return digest.hexdigest()[:24]
 
 

@@ -9,7 +9,12 @@ import pytest
 import yaml
 
 from smallcrop_pipelines.capture.frames import load_frame, read_image, read_pose, write_image, write_pose
-from smallcrop_pipelines.capture.layout import capture_versions, discover_captures, find_capture, partition_key
+from smallcrop_pipelines.capture.layout import (
+    capture_versions,
+    discover_captures,
+    find_capture,
+    partition_key,
+)
 from smallcrop_pipelines.errors import InputError
 
 RIG = {"width": 64, "height": 48, "fx": 100.0, "fy": 100.0, "cx": 32.0, "cy": 24.0, "baseline_m": 0.06}
