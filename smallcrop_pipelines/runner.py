@@ -8,6 +8,8 @@ capture is its own run, so one bad capture fails alone and the others go on.
 from __future__ import annotations
 
 import logging
+import os
+import socket
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -58,6 +60,59 @@ def read_settings(out: str | Path) -> dict[str, str]:
     return (yaml.safe_load(path.read_text(encoding="utf-8")) or {}) if path.is_file() else {}
 
 
+PID_TAG, HOST_TAG = "smallcrop/pid", "smallcrop/host"
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def release_stale_claims(instance: dg.DagsterInstance, progress: Callable[[str], None] = print) -> int:
+    """Free concurrency-pool slots held by runs that can no longer release them.
+
+    A command-line run killed inside a pooled step (``duckdb_writer``) leaves its slot claimed,
+    and every later run would wait for it forever. A slot is stale when its run is unknown or
+    finished, or when it is a command-line run of this host whose process is gone (that run is
+    then marked failed, so the UI tells the truth). Runs launched by the daemon are left to the
+    daemon's run monitoring.
+
+    Returns:
+        The number of runs whose slots were freed.
+    """
+    storage = instance.event_log_storage
+    if not storage.supports_global_concurrency_limits:
+        return 0
+    freed: set[str] = set()
+    for key in storage.get_concurrency_keys():
+        info = storage.get_concurrency_info(key)
+        # claimed slots and steps queued for one: a queued step of a dead run would be handed
+        # the slot as soon as it is freed, and hold it forever in turn
+        for run_id in dict.fromkeys([s.run_id for s in info.claimed_slots] + [s.run_id for s in info.pending_steps]):
+            if run_id in freed:
+                continue
+            run = instance.get_run_by_id(run_id)
+            dead_cli_run = (
+                run is not None
+                and not run.is_finished
+                and run.tags.get(HOST_TAG) == socket.gethostname()
+                and PID_TAG in run.tags
+                and not _pid_alive(int(run.tags[PID_TAG]))
+            )
+            if run is None or run.is_finished or dead_cli_run:
+                if dead_cli_run:
+                    instance.report_run_failed(run, "the smallcrop process running it has gone")
+                storage.free_concurrency_slots_for_run(run_id)
+                freed.add(run_id)
+                progress(f"freed the '{key}' pool slot of stale run {run_id}")
+    return len(freed)
+
+
 @dataclass
 class RunSummary:
     """What a command-line run did, capture by capture."""
@@ -106,6 +161,7 @@ def run_captures(
     out.mkdir(parents=True, exist_ok=True)
     remember_settings(out, captures=str(captures), env=env)
     instance = open_instance(out)
+    release_stale_claims(instance, progress)
     defs = build_definitions(captures, out, env)
     job = defs.resolve_job_def(stereo_job.name)
     plan: CapturePlan = plan_capture_runs(instance, captures, sections)
@@ -127,7 +183,11 @@ def run_captures(
             asset_selection=selection,
             raise_on_error=False,
             run_config=QUIET_RUN_CONFIG,
-            tags={"smallcrop/capture": run.ref.relpath},
+            tags={
+                "smallcrop/capture": run.ref.relpath,
+                PID_TAG: str(os.getpid()),
+                HOST_TAG: socket.gethostname(),
+            },
         )
         summary.run_ids.append(result.run_id)
         if result.success:

@@ -1,0 +1,59 @@
+"""Command-line runs recover from a run killed inside a pooled step."""
+
+import socket
+import subprocess
+import threading
+
+import dagster as dg
+from dagster._core.storage.dagster_run import DagsterRun, DagsterRunStatus
+
+from smallcrop_pipelines.runner import HOST_TAG, PID_TAG, open_instance, release_stale_claims, run_captures
+
+
+def dead_pid() -> int:
+    proc = subprocess.Popen(["true"])
+    proc.wait()
+    return proc.pid
+
+
+def test_slot_of_a_killed_cli_run_is_freed_and_the_run_marked_failed(capture_root, tmp_path):
+    out = tmp_path / "out"
+    instance = open_instance(out)
+    storage = instance.event_log_storage
+    storage.initialize_concurrency_limit_to_default("duckdb_writer")
+    killed = DagsterRun(
+        job_name="stereo",
+        run_id="killed-run",
+        status=DagsterRunStatus.STARTED,
+        tags={PID_TAG: str(dead_pid()), HOST_TAG: socket.gethostname()},
+    )
+    instance.add_run(killed)
+    storage.claim_concurrency_slot("duckdb_writer", "killed-run", "stereo_frames")
+    storage.claim_concurrency_slot("duckdb_writer", "unknown-run", "stereo_frames")  # pending behind it
+
+    result: dict = {}
+    worker = threading.Thread(target=lambda: result.setdefault("s", run_captures(capture_root, out, progress=lambda m: None)))
+    worker.start()
+    worker.join(timeout=90)
+    assert not worker.is_alive(), "the run waited on a stale pool slot"
+    assert len(result["s"].succeeded) == 3
+    assert instance.get_run_by_id("killed-run").status == DagsterRunStatus.FAILURE
+    assert storage.get_concurrency_info("duckdb_writer").claimed_slots == []
+
+
+def test_live_runs_keep_their_slots(tmp_path):
+    instance = open_instance(tmp_path / "out")
+    storage = instance.event_log_storage
+    storage.initialize_concurrency_limit_to_default("duckdb_writer")
+    live = DagsterRun(
+        job_name="stereo",
+        run_id="live-run",
+        status=DagsterRunStatus.STARTED,
+        tags={PID_TAG: str(subprocess.os.getpid()), HOST_TAG: socket.gethostname()},
+    )
+    instance.add_run(live)
+    storage.claim_concurrency_slot("duckdb_writer", "live-run", "stereo_frames")
+    assert release_stale_claims(instance, progress=lambda m: None) == 0
+    assert [s.run_id for s in storage.get_concurrency_info("duckdb_writer").claimed_slots] == ["live-run"]
+    assert instance.get_run_by_id("live-run").status == DagsterRunStatus.STARTED
+    assert isinstance(instance, dg.DagsterInstance)
