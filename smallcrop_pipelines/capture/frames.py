@@ -17,6 +17,7 @@ import yaml
 
 from smallcrop_pipelines.capture.rig import Rig, find_rig_file, load_rig
 from smallcrop_pipelines.errors import InputError
+from smallcrop_pipelines.validation import rigid_transform
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 POSE_FILENAME = "pose.txt"
@@ -111,14 +112,7 @@ def read_pose(path: str | Path) -> np.ndarray:
         raise InputError(path, None, "must hold 16 whitespace-separated numbers") from None
     if len(values) != 16:
         raise InputError(path, None, f"must hold 16 numbers (a 4×4 matrix), got {len(values)}")
-    T = np.array(values, dtype=np.float64).reshape(4, 4)
-    if not np.all(np.isfinite(T)):
-        raise InputError(path, None, "must be finite (has NaN or inf)")
-    if not np.allclose(T[3], [0, 0, 0, 1]):
-        raise InputError(path, "row 4", f"must be 0 0 0 1 (got {T[3].tolist()})")
-    R = T[:3, :3]
-    if not np.allclose(R @ R.T, np.eye(3), atol=1e-3) or np.linalg.det(R) < 0:
-        raise InputError(path, "rotation", "the upper-left 3×3 must be a rotation matrix")
+    T = rigid_transform(path, None, np.array(values, dtype=np.float64).reshape(4, 4))
     return T
 
 

@@ -23,6 +23,7 @@ import numpy as np
 import yaml
 
 from smallcrop_pipelines.errors import InputError
+from smallcrop_pipelines.validation import is_rotation, load_yaml_mapping, matrix, number
 
 RIG_FILENAME = "rig.yaml"
 
@@ -142,17 +143,6 @@ Rig = StereoRig | UnrectifiedRig
 # --------------------------------------------------------------------------- parsing
 
 
-def _number(path: Path, field: str, value: Any, *, positive: bool = False) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise InputError(path, field, f"must be a number (got {value!r})")
-    out = float(value)
-    if not math.isfinite(out):
-        raise InputError(path, field, f"must be finite (got {value!r})")
-    if positive and out <= 0:
-        raise InputError(path, field, f"must be > 0 (got {value!r})")
-    return out
-
-
 def _size(path: Path, data: dict[str, Any], field: str) -> int:
     if field not in data:
         raise InputError(path, field, "missing")
@@ -162,24 +152,12 @@ def _size(path: Path, data: dict[str, Any], field: str) -> int:
     return int(value)
 
 
-def _matrix(path: Path, field: str, value: Any, shape: tuple[int, ...]) -> np.ndarray:
-    try:
-        arr = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise InputError(path, field, f"must be a numeric array of shape {shape}") from None
-    if arr.shape != shape:
-        raise InputError(path, field, f"must have shape {shape} (got {arr.shape})")
-    if not np.all(np.isfinite(arr)):
-        raise InputError(path, field, "must be finite (has NaN or inf)")
-    return arr
-
-
 def _intrinsics(path: Path, side: str, value: Any) -> tuple[np.ndarray, np.ndarray]:
     if not isinstance(value, dict):
         raise InputError(path, side, "must be a mapping with K and dist")
     if "K" not in value:
         raise InputError(path, f"{side}.K", "missing")
-    K = _matrix(path, f"{side}.K", value["K"], (3, 3))  # noqa: N806
+    K = matrix(path, f"{side}.K", value["K"], (3, 3))  # noqa: N806
     if K[0, 0] <= 0 or K[1, 1] <= 0:
         raise InputError(path, f"{side}.K", f"focal lengths must be > 0 (got {K[0, 0]}, {K[1, 1]})")
     if not (K[1, 0] == K[2, 0] == K[2, 1] == 0 and K[2, 2] == 1):
@@ -211,12 +189,12 @@ def rig_from_dict(data: Any, path: str | Path = RIG_FILENAME) -> Rig:
         for field in ("fx", "fy", "cx", "cy", "baseline_m"):
             if field not in data:
                 raise InputError(path, field, "missing")
-        fx = _number(path, "fx", data["fx"], positive=True)
-        fy = _number(path, "fy", data["fy"], positive=True)
-        cx = _number(path, "cx", data["cx"])
-        cy = _number(path, "cy", data["cy"])
-        cx_right = _number(path, "cx_right", data.get("cx_right", cx))
-        baseline = _number(path, "baseline_m", data["baseline_m"], positive=True)
+        fx = number(path, "fx", data["fx"], positive=True)
+        fy = number(path, "fy", data["fy"], positive=True)
+        cx = number(path, "cx", data["cx"])
+        cy = number(path, "cy", data["cy"])
+        cx_right = number(path, "cx_right", data.get("cx_right", cx))
+        baseline = number(path, "baseline_m", data["baseline_m"], positive=True)
         if baseline > 10:
             raise InputError(path, "baseline_m", f"must be in metres (got {baseline}; mm?)")
         return StereoRig(width, height, fx, fy, cx, cy, cx_right, baseline)
@@ -225,10 +203,10 @@ def rig_from_dict(data: Any, path: str | Path = RIG_FILENAME) -> Rig:
             raise InputError(path, field, "missing")
     K_left, dist_left = _intrinsics(path, "left", data["left"])  # noqa: N806
     K_right, dist_right = _intrinsics(path, "right", data["right"])  # noqa: N806
-    R = _matrix(path, "R", data["R"], (3, 3))  # noqa: N806
-    if not np.allclose(R @ R.T, np.eye(3), atol=1e-4) or np.linalg.det(R) < 0:
+    R = matrix(path, "R", data["R"], (3, 3))  # noqa: N806
+    if not is_rotation(R):
         raise InputError(path, "R", "must be a rotation matrix (orthonormal, det = +1)")
-    T = _matrix(path, "T", np.asarray(data["T"], dtype=object).ravel().tolist(), (3,))  # noqa: N806
+    T = matrix(path, "T", np.asarray(data["T"], dtype=object).ravel().tolist(), (3,))  # noqa: N806
     if not 0 < np.linalg.norm(T) <= 10:
         raise InputError(path, "T", f"baseline |T| must be > 0 and in metres (got {np.linalg.norm(T)})")
     return UnrectifiedRig(width, height, K_left, dist_left, K_right, dist_right, R, T)
@@ -240,18 +218,7 @@ def load_rig(path: str | Path) -> Rig:
     Raises:
         InputError: the file is missing, not YAML, or a field is missing or absurd.
     """
-    path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise InputError(path, None, "rig file not found") from None
-    except (OSError, UnicodeDecodeError) as err:
-        raise InputError(path, None, f"cannot read rig file ({err})") from None
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as err:
-        raise InputError(path, None, f"not valid YAML ({err})") from None
-    return rig_from_dict(data, path)
+    return rig_from_dict(load_yaml_mapping(path, "rig"), path)
 
 
 def save_rig(rig: Rig, path: str | Path) -> Path:

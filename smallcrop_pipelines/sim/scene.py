@@ -29,7 +29,7 @@ import yaml
 
 from smallcrop_pipelines.capture.rig import StereoRig
 from smallcrop_pipelines.errors import InputError
-from smallcrop_pipelines.sim.geometry import is_rigid
+from smallcrop_pipelines.validation import integer, load_yaml_mapping, mapping, number, rigid_transform
 
 SCENE_FILENAME = "scene.yaml"
 TRUTH_FILENAME = "truth.csv"
@@ -44,7 +44,6 @@ TAG_FAMILIES = ("tag36h11",)
 #: Number of ids in tag36h11.
 TAG36H11_IDS = 587
 #: Rotation tolerance for poses read from files (written by hand or with few digits).
-_RIGID_ATOL = 1e-4
 
 _TOP_KEYS = ("units", "camera", "robot", "camera_start", "objects", "tags", "wind")
 _CAMERA_KEYS = ("width", "height", "fx", "fy", "cx", "cy", "baseline_m", "depth_noise_m")
@@ -378,69 +377,21 @@ class Scene:
 # --------------------------------------------------------------------------- parsing
 
 
-def _number(path: Path, name: str, value: Any, *, positive: bool = False, nonneg: bool = False) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise InputError(path, name, f"must be a number (got {value!r})")
-    out = float(value)
-    if not math.isfinite(out):
-        raise InputError(path, name, f"must be finite (got {value!r})")
-    if positive and out <= 0:
-        raise InputError(path, name, f"must be > 0 (got {value!r})")
-    if nonneg and out < 0:
-        raise InputError(path, name, f"must be >= 0 (got {value!r})")
-    return out
-
-
-def _integer(path: Path, name: str, value: Any, *, minimum: int | None = None) -> int:
-    if isinstance(value, bool) or not isinstance(value, int):
-        raise InputError(path, name, f"must be an integer (got {value!r})")
-    if minimum is not None and value < minimum:
-        raise InputError(path, name, f"must be >= {minimum} (got {value!r})")
-    return int(value)
-
-
-def _rigid(path: Path, name: str, value: Any) -> np.ndarray:
-    try:
-        T = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise InputError(path, name, "must be a 4×4 matrix of numbers") from None
-    if T.shape != (4, 4):
-        raise InputError(path, name, f"must be a 4×4 matrix (got shape {T.shape})")
-    if not np.all(np.isfinite(T)):
-        raise InputError(path, name, "must be finite (has NaN or inf)")
-    if not np.allclose(T[3], [0, 0, 0, 1], atol=1e-9):
-        raise InputError(path, name, f"last row must be [0, 0, 0, 1] (got {T[3].tolist()})")
-    if not is_rigid(T, atol=_RIGID_ATOL):
-        raise InputError(
-            path, name, "must be rigid: the upper-left 3×3 must be a rotation (orthonormal, det +1)"
-        )
-    return T
-
-
-def _mapping(path: Path, name: str, value: Any, allowed: tuple[str, ...]) -> dict[str, Any]:
-    if not isinstance(value, dict):
-        raise InputError(path, name, f"must be a mapping (got {type(value).__name__})")
-    for key in value:
-        if key not in allowed:
-            raise InputError(path, f"{name}.{key}", f"unknown field (expected one of {', '.join(allowed)})")
-    return value
-
-
 def _camera(path: Path, data: Any) -> CameraSpec:
-    data = _mapping(path, "camera", data, _CAMERA_KEYS)
+    data = mapping(path, "camera", data, _CAMERA_KEYS)
     for key in ("width", "height", "fx", "fy", "cx", "cy", "baseline_m"):
         if key not in data:
             raise InputError(path, f"camera.{key}", "missing")
-    width = _integer(path, "camera.width", data["width"], minimum=1)
-    height = _integer(path, "camera.height", data["height"], minimum=1)
-    fx = _number(path, "camera.fx", data["fx"], positive=True)
-    fy = _number(path, "camera.fy", data["fy"], positive=True)
-    cx = _number(path, "camera.cx", data["cx"])
-    cy = _number(path, "camera.cy", data["cy"])
-    baseline = _number(path, "camera.baseline_m", data["baseline_m"], positive=True)
+    width = integer(path, "camera.width", data["width"], minimum=1)
+    height = integer(path, "camera.height", data["height"], minimum=1)
+    fx = number(path, "camera.fx", data["fx"], positive=True)
+    fy = number(path, "camera.fy", data["fy"], positive=True)
+    cx = number(path, "camera.cx", data["cx"])
+    cy = number(path, "camera.cy", data["cy"])
+    baseline = number(path, "camera.baseline_m", data["baseline_m"], positive=True)
     if baseline > 10:
         raise InputError(path, "camera.baseline_m", f"must be in metres (got {baseline}; mm?)")
-    noise = _number(path, "camera.depth_noise_m", data.get("depth_noise_m", 0.0), nonneg=True)
+    noise = number(path, "camera.depth_noise_m", data.get("depth_noise_m", 0.0), nonneg=True)
     if noise > 1:
         raise InputError(path, "camera.depth_noise_m", f"must be in metres (got {noise}; mm?)")
     return CameraSpec(width, height, fx, fy, cx, cy, baseline, noise)
@@ -490,7 +441,7 @@ def _objects(path: Path, folder: Path, data: Any) -> list[SceneObject]:
     explicit: dict[int, int] = {}
     for i, item in enumerate(data):
         name = f"objects[{i}]"
-        item = _mapping(path, name, item, _OBJECT_KEYS)
+        item = mapping(path, name, item, _OBJECT_KEYS)
         for key in ("mesh", "kind"):
             if key not in item:
                 raise InputError(path, f"{name}.{key}", "missing")
@@ -502,7 +453,7 @@ def _objects(path: Path, folder: Path, data: Any) -> list[SceneObject]:
             raise InputError(path, f"{name}.mesh", f"must be a file name (got {mesh_name!r})")
         obj_id = None
         if item.get("id") is not None:
-            obj_id = _integer(path, f"{name}.id", item["id"], minimum=0)
+            obj_id = integer(path, f"{name}.id", item["id"], minimum=0)
             if obj_id in explicit:
                 raise InputError(
                     path, f"{name}.id", f"duplicate id {obj_id} (also objects[{explicit[obj_id]}])"
@@ -530,7 +481,7 @@ def _tags(path: Path, data: Any) -> list[TagSpec]:
     seen: dict[int, int] = {}
     for i, item in enumerate(data):
         name = f"tags[{i}]"
-        item = _mapping(path, name, item, _TAG_KEYS)
+        item = mapping(path, name, item, _TAG_KEYS)
         for key in ("tag_id", "size_m", "T_world_tag"):
             if key not in item:
                 raise InputError(path, f"{name}.{key}", "missing")
@@ -539,16 +490,16 @@ def _tags(path: Path, data: Any) -> list[TagSpec]:
             raise InputError(
                 path, f"{name}.family", f"must be one of {', '.join(TAG_FAMILIES)} (got {family!r})"
             )
-        tag_id = _integer(path, f"{name}.tag_id", item["tag_id"], minimum=0)
+        tag_id = integer(path, f"{name}.tag_id", item["tag_id"], minimum=0)
         if tag_id >= TAG36H11_IDS:
             raise InputError(path, f"{name}.tag_id", f"tag36h11 ids are 0..{TAG36H11_IDS - 1} (got {tag_id})")
         if tag_id in seen:
             raise InputError(path, f"{name}.tag_id", f"duplicate tag id {tag_id} (also tags[{seen[tag_id]}])")
         seen[tag_id] = i
-        size = _number(path, f"{name}.size_m", item["size_m"], positive=True)
+        size = number(path, f"{name}.size_m", item["size_m"], positive=True)
         if size > 5:
             raise InputError(path, f"{name}.size_m", f"must be in metres (got {size}; mm?)")
-        T = _rigid(path, f"{name}.T_world_tag", item["T_world_tag"])
+        T = rigid_transform(path, f"{name}.T_world_tag", item["T_world_tag"])
         tags.append(TagSpec(tag_id, size, T, family))
     return tags
 
@@ -637,18 +588,7 @@ def load_scene(folder: str | Path) -> Scene:
     if folder.name == SCENE_FILENAME and folder.is_file():
         folder = folder.parent
     path = folder / SCENE_FILENAME
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise InputError(path, None, "scene file not found") from None
-    except (OSError, UnicodeDecodeError) as err:
-        raise InputError(path, None, f"cannot read scene file ({err})") from None
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as err:
-        raise InputError(path, None, f"not valid YAML ({err})") from None
-    if not isinstance(data, dict):
-        raise InputError(path, None, f"must be a YAML mapping (got {type(data).__name__})")
+    data = load_yaml_mapping(path, "scene")
     for key in data:
         if key not in _TOP_KEYS:
             raise InputError(path, str(key), f"unknown field (expected one of {', '.join(_TOP_KEYS)})")
@@ -661,19 +601,19 @@ def load_scene(folder: str | Path) -> Scene:
     camera = _camera(path, data["camera"])
     T_world_base = np.eye(4)
     if data.get("robot") is not None:
-        robot = _mapping(path, "robot", data["robot"], ("T_world_base",))
+        robot = mapping(path, "robot", data["robot"], ("T_world_base",))
         if "T_world_base" not in robot:
             raise InputError(path, "robot.T_world_base", "missing")
-        T_world_base = _rigid(path, "robot.T_world_base", robot["T_world_base"])
+        T_world_base = rigid_transform(path, "robot.T_world_base", robot["T_world_base"])
     if "camera_start" not in data:
         raise InputError(path, "camera_start", "missing (4×4 T_world_camera of the first view)")
-    camera_start = _rigid(path, "camera_start", data["camera_start"])
+    camera_start = rigid_transform(path, "camera_start", data["camera_start"])
     objects = _objects(path, folder, data.get("objects"))
     tags = _tags(path, data.get("tags"))
     wind = 0.0
     if data.get("wind") is not None:
-        w = _mapping(path, "wind", data["wind"], ("translation_std_m",))
-        wind = _number(path, "wind.translation_std_m", w.get("translation_std_m", 0.0), nonneg=True)
+        w = mapping(path, "wind", data["wind"], ("translation_std_m",))
+        wind = number(path, "wind.translation_std_m", w.get("translation_std_m", 0.0), nonneg=True)
         if wind > 1:
             raise InputError(path, "wind.translation_std_m", f"must be in metres (got {wind}; mm?)")
     if (folder / TRUTH_FILENAME).is_file():

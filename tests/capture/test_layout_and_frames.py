@@ -149,8 +149,8 @@ def test_bad_frames_name_file_and_field(root):
     [
         ("1 0 0 0\n0 1 0 0\n0 0 1 0\n", "16 numbers"),
         ("1 0 0 0 0 1 0 0 0 0 1 0 0 0 0 x", "16 whitespace-separated"),
-        ("2 0 0 0 0 1 0 0 0 0 1 0 0 0 0 1", "rotation"),
-        ("1 0 0 0 0 1 0 0 0 0 1 0 0 0 1 1", "row 4"),
+        ("2 0 0 0 0 1 0 0 0 0 1 0 0 0 0 1", "must be rigid"),
+        ("1 0 0 0 0 1 0 0 0 0 1 0 0 0 1 1", r"last row must be \[0, 0, 0, 1\]"),
         ("1 0 0 nan 0 1 0 0 0 0 1 0 0 0 0 1", "finite"),
     ],
 )
