@@ -13,7 +13,7 @@ import pandas as pd
 
 from smallcrop_pipelines.assets.captures import CAPTURES
 from smallcrop_pipelines.assets.metadata import preview, timed
-from smallcrop_pipelines.capture.layout import capture_versions, find_capture
+from smallcrop_pipelines.capture.layout import capture_versions
 from smallcrop_pipelines.capture.rig import StereoRig, UnrectifiedRig, rig_from_dict
 from smallcrop_pipelines.resources.cameras import ReplayStereoCamera
 from smallcrop_pipelines.resources.disparity import DisparityBackend
@@ -66,7 +66,7 @@ def rectified_frames(
     """
     key = context.partition_key
     root = camera.root
-    ref = find_capture(root, key)
+    ref = camera.locate(key)
     timings: dict[str, float] = {}
     with timed(timings, "read_s"):
         frame = camera.read(ref.relpath)
@@ -266,7 +266,7 @@ def frame_poses(
 
     key = context.partition_key
     root = camera.root
-    ref = find_capture(root, key)
+    ref = camera.locate(key)
     pose_file = ref.folder(root) / POSE_FILENAME
     pose = read_pose(pose_file) if pose_file.is_file() else np.full((4, 4), np.nan)
     arrays.write("frame_poses", key, {"T_world_camera": pose}, attrs={"has_pose": pose_file.is_file()})

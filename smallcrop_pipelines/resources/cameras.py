@@ -25,7 +25,8 @@ import dagster as dg
 import numpy as np
 from pydantic import PrivateAttr
 
-from smallcrop_pipelines.capture.frames import IMAGE_SUFFIXES, Frame, load_frame
+from smallcrop_pipelines.capture.frames import Frame, load_frame
+from smallcrop_pipelines.capture.layout import CaptureRef, discover_captures, find_capture
 from smallcrop_pipelines.capture.rig import RIG_FILENAME, Rig, load_rig
 
 
@@ -184,18 +185,14 @@ class ReplayStereoCamera(StereoCamera):
             frame.left, frame.right, frame.rig, frame.T_world_camera, key, meta=dict(frame.meta)
         )
 
-    def frames(self, section: str | None = None) -> list[str]:
-        """Relative folders (POSIX, sorted) under the root — or under ``ROOT/section`` — that
-        hold a left image; a listing, not a validation."""
-        root = Path(self.root)
-        base = root if section is None else self._folder(section)
-        found = {
-            p.parent.relative_to(root).as_posix()
-            for suffix in IMAGE_SUFFIXES
-            for p in base.rglob(f"left{suffix}")
-            if p.is_file()
-        }
-        return sorted(found)
+    def captures(self) -> list[CaptureRef]:
+        """The stereo captures under the root (CONTRACTS.md §3; seed-scan images excluded)."""
+        refs, _ = discover_captures(self.root)
+        return [r for r in refs if r.section != "seed_scans"]
+
+    def locate(self, key: str) -> CaptureRef:
+        """The capture of an opaque partition key (:func:`~smallcrop_pipelines.capture.layout.find_capture`)."""
+        return find_capture(self.root, key)
 
 
 #: Camera implementations by name, chosen per environment.

@@ -99,8 +99,9 @@ def test_keyed_captures_do_not_depend_on_order(sim):
 def test_replay_errors_and_listing(sim):
     base, folders, _ = sim
     replay = ReplayStereoCamera(root=str(base / "root"))
-    assert replay.frames() == sorted(f.relative_to(base / "root").as_posix() for f in folders)
-    assert replay.frames("fruitlets/2021-05-18") == ["fruitlets/2021-05-18/c000"]
+    refs = replay.captures()
+    assert [r.relpath for r in refs] == sorted(f.relative_to(base / "root").as_posix() for f in folders)
+    assert replay.locate(refs[0].key) == refs[0]
     with pytest.raises(ValueError, match="cannot move"):
         replay.capture(pose=np.eye(4), key="fruitlets/2021-05-18/c000")
     with pytest.raises(ValueError, match="key"):
