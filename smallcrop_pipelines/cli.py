@@ -182,7 +182,9 @@ def _print_summary(summary, out: Path) -> int:
         print(f"failed: {relpath}: {reason}", file=sys.stderr)
     if summary.failed:
         first, reason = summary.failed[0]
-        print(f"smallcrop: {len(summary.failed)} capture(s) failed; first: {first}: {reason}", file=sys.stderr)
+        print(
+            f"smallcrop: {len(summary.failed)} capture(s) failed; first: {first}: {reason}", file=sys.stderr
+        )
         return 1
     return 0
 
@@ -193,7 +195,9 @@ def cmd_run_stereo(args: argparse.Namespace) -> int:
     from smallcrop_pipelines.runner import run_captures
 
     extra = [dg.AssetKey("point_clouds")] if args.points else []
-    summary = run_captures(args.captures, args.out, extra_assets=extra, env=os.environ.get("SMALLCROP_ENV", "local"))
+    summary = run_captures(
+        args.captures, args.out, extra_assets=extra, env=os.environ.get("SMALLCROP_ENV", "local")
+    )
     return _print_summary(summary, Path(args.out))
 
 
@@ -231,7 +235,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
     status = _print_summary(summary, out)
     print(f"[demo] finished in {time.perf_counter() - start:.0f} s")
     print("[demo] pipelines run: stereo (rectified frames, disparities, stereo_frames, frame poses).")
-    print("[demo] not yet in the demo: fruitlet sizing, sorghum counting, next-best-view (their issues are open).")
+    print(
+        "[demo] not yet in the demo: fruitlet sizing, sorghum counting, next-best-view (their issues are open)."
+    )
     print(f"[demo] tables: {out / 'smallcrop.duckdb'}   arrays: {out / 'smallcrop.zarr'}")
     print(f"[demo] open the runs, logs and asset graph in the Dagster UI:  smallcrop ui --out {out}")
     return status
@@ -262,7 +268,9 @@ def cmd_ui(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    key = tuple(v for v in (args.command, getattr(args, "kind", None) or getattr(args, "pipeline", None)) if v)
+    key = tuple(
+        v for v in (args.command, getattr(args, "kind", None) or getattr(args, "pipeline", None)) if v
+    )
     try:
         if key in NOT_YET:
             raise CommandError(f"{' '.join(key)}: not implemented yet: {NOT_YET[key]}")

@@ -62,7 +62,9 @@ def load_preset(env: str) -> dict[str, Any]:
     raise ValueError(f"SMALLCROP_ENV={env!r}: no preset {path} (available: {', '.join(available) or 'none'})")
 
 
-def _choose(preset: dict[str, Any], name: str, kinds: dict[str, type], **extra: Any) -> dg.ConfigurableResource:
+def _choose(
+    preset: dict[str, Any], name: str, kinds: dict[str, type], **extra: Any
+) -> dg.ConfigurableResource:
     entry = preset.get(name) or {}
     kind = entry.get("kind")
     if kind not in kinds:

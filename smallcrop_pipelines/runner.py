@@ -93,7 +93,9 @@ def release_stale_claims(instance: dg.DagsterInstance, progress: Callable[[str],
         info = storage.get_concurrency_info(key)
         # claimed slots and steps queued for one: a queued step of a dead run would be handed
         # the slot as soon as it is freed, and hold it forever in turn
-        for run_id in dict.fromkeys([s.run_id for s in info.claimed_slots] + [s.run_id for s in info.pending_steps]):
+        for run_id in dict.fromkeys(
+            [s.run_id for s in info.claimed_slots] + [s.run_id for s in info.pending_steps]
+        ):
             if run_id in freed:
                 continue
             run = instance.get_run_by_id(run_id)
@@ -176,7 +178,9 @@ def run_captures(
         progress(f"{len(plan.unchanged)} capture(s) unchanged since their last run: nothing to do for them")
     for i, run in enumerate(plan.runs, 1):
         selection = list(dict.fromkeys([*run.asset_keys, *extra_assets]))
-        progress(f"[{i}/{len(plan.runs)}] {run.ref.relpath} ({run.ref.key}): {', '.join(k.path[-1] for k in selection)}")
+        progress(
+            f"[{i}/{len(plan.runs)}] {run.ref.relpath} ({run.ref.key}): {', '.join(k.path[-1] for k in selection)}"
+        )
         result = job.execute_in_process(
             instance=instance,
             partition_key=run.ref.key,

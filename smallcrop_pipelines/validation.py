@@ -103,5 +103,7 @@ def rigid_transform(path: Path, field: str | None, value: Any) -> np.ndarray:
     if not np.allclose(T[3], [0, 0, 0, 1], atol=1e-9):
         raise InputError(path, field, f"last row must be [0, 0, 0, 1] (got {T[3].tolist()})")
     if not is_rotation(T[:3, :3]):
-        raise InputError(path, field, "must be rigid: the upper-left 3×3 must be a rotation (orthonormal, det +1)")
+        raise InputError(
+            path, field, "must be rigid: the upper-left 3×3 must be a rotation (orthonormal, det +1)"
+        )
     return T

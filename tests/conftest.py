@@ -36,7 +36,9 @@ def plane_pair(rig: dict, depth_m: float, seed: int) -> tuple[np.ndarray, np.nda
     return left.clip(0, 255).astype(np.uint8), right.clip(0, 255).astype(np.uint8)
 
 
-def write_plane_capture(folder: Path, depth_m: float, seed: int, rig: dict = TINY_RIG, pose: bool = True) -> Path:
+def write_plane_capture(
+    folder: Path, depth_m: float, seed: int, rig: dict = TINY_RIG, pose: bool = True
+) -> Path:
     """Write one frame folder of a textured plane at ``depth_m``."""
     left, right = plane_pair(rig, depth_m, seed)
     write_image(folder / "left.png", left)

@@ -64,7 +64,22 @@ def test_unfinished_commands_say_so(argv, capsys):
 def test_calibrate_real_chessboard_then_rectified_rows_agree(tmp_path, capsys):
     pairs = DATA / "opencv_stereo_chessboard"
     rig_path = tmp_path / "rig.yaml"
-    assert main(["calibrate", "--pairs", str(pairs), "--board", "9x6", "--square-mm", "25", "--out", str(rig_path)]) == 0
+    assert (
+        main(
+            [
+                "calibrate",
+                "--pairs",
+                str(pairs),
+                "--board",
+                "9x6",
+                "--square-mm",
+                "25",
+                "--out",
+                str(rig_path),
+            ]
+        )
+        == 0
+    )
     printed = capsys.readouterr().out
     assert "RMS reprojection error" in printed
     rig = load_rig(rig_path)
@@ -78,7 +93,9 @@ def test_calibrate_real_chessboard_then_rectified_rows_agree(tmp_path, capsys):
         if not (found[0][0] and found[1][0]):
             continue
         crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 30, 0.01)
-        corners = [cv2.cornerSubPix(g, f[1], (5, 5), (-1, -1), crit).reshape(-1, 2) for g, f in zip(grey, found)]
+        corners = [
+            cv2.cornerSubPix(g, f[1], (5, 5), (-1, -1), crit).reshape(-1, 2) for g, f in zip(grey, found, strict=True)
+        ]
         left_r = rectify_points(corners[0], "left", rect)
         right_r = rectify_points(corners[1], "right", rect)
         dy.append(left_r[:, 1] - right_r[:, 1])
@@ -112,7 +129,9 @@ def test_demo_runs_end_to_end(tmp_path, capsys):
 
     rows = TableStore(out / "smallcrop.duckdb").read("stereo_frames")
     assert len(rows) == 2
-    assert (rows.valid_fraction > 0.3).all()
+    # flash captures: dark, textureless background is invalid; the lit plant must match
+    assert (rows.valid_fraction > 0.1).all()
+    assert rows.median_depth_m.between(0.18, 0.36).all()  # the simulated hand-held range
     # a second demo run into the same OUT re-simulates identical files and so runs nothing
     shutil.rmtree(out / "sim")
     assert main(["demo", "--out", str(out), "--captures", "2"]) == 0

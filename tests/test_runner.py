@@ -32,7 +32,9 @@ def test_slot_of_a_killed_cli_run_is_freed_and_the_run_marked_failed(capture_roo
     storage.claim_concurrency_slot("duckdb_writer", "unknown-run", "stereo_frames")  # pending behind it
 
     result: dict = {}
-    worker = threading.Thread(target=lambda: result.setdefault("s", run_captures(capture_root, out, progress=lambda m: None)))
+    worker = threading.Thread(
+        target=lambda: result.setdefault("s", run_captures(capture_root, out, progress=lambda m: None))
+    )
     worker.start()
     worker.join(timeout=90)
     assert not worker.is_alive(), "the run waited on a stale pool slot"

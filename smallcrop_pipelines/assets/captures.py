@@ -12,7 +12,6 @@ agree on what "new" and "changed" mean:
 * an unchanged capture runs nothing.
 """
 
-
 import json
 import os
 from collections.abc import Iterable

@@ -34,7 +34,9 @@ def preview(image: np.ndarray, *, title: str = "preview") -> dg.MetadataValue:
     else:
         bgr = cv2.cvtColor(image, cv2.COLOR_RGB2BGR) if image.ndim == 3 else image
     scale = PREVIEW_WIDTH_PX / bgr.shape[1]
-    small = cv2.resize(bgr, (PREVIEW_WIDTH_PX, max(1, round(bgr.shape[0] * scale))), interpolation=cv2.INTER_AREA)
+    small = cv2.resize(
+        bgr, (PREVIEW_WIDTH_PX, max(1, round(bgr.shape[0] * scale))), interpolation=cv2.INTER_AREA
+    )
     ok, buf = cv2.imencode(".jpg", small, [cv2.IMWRITE_JPEG_QUALITY, 80])
     if not ok:  # pragma: no cover - OpenCV always encodes a uint8 image
         return dg.MetadataValue.text("preview unavailable")

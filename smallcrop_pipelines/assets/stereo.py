@@ -6,7 +6,6 @@ per-capture summary row lives in the DuckDB table ``stereo_frames``. Assets pass
 Dagster's IO managers: each reads what it needs from the stores, so nothing big is pickled.
 """
 
-
 import dagster as dg
 import numpy as np
 import pandas as pd
@@ -142,7 +141,9 @@ def disparities(
     }
     attrs = {"backend": disparity.describe(), **stats, **timings}
     path = arrays.write("disparities", key, {"disparity_px": disp.astype(np.float32)}, attrs=attrs)
-    if stats["valid_fraction"] < 0.2:
+    # flash captures leave the dark background invalid, so a low share is normal; almost none
+    # means the working distance (search range) or the rig is wrong
+    if stats["valid_fraction"] < 0.05:
         context.log.warning(
             f"{frame_attrs['relpath']}: only {stats['valid_fraction']:.0%} of pixels have a valid disparity"
         )

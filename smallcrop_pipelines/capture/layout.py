@@ -157,7 +157,9 @@ def discover_captures(root: str | Path) -> tuple[list[CaptureRef], list[LayoutPr
                     if len(group.name) != 10:
                         raise ValueError
                 except ValueError:
-                    problems.append(LayoutProblem(rel(group), "fruitlet day folders must be named YYYY-MM-DD"))
+                    problems.append(
+                        LayoutProblem(rel(group), "fruitlet day folders must be named YYYY-MM-DD")
+                    )
                     continue
             for frame in _children(group):
                 if bad_name(frame):
@@ -169,11 +171,15 @@ def discover_captures(root: str | Path) -> tuple[list[CaptureRef], list[LayoutPr
                     problems.append(LayoutProblem(rel(frame), "frame folder without left.png / left.jpg"))
                     continue
                 r = rel(frame)
-                refs.append(CaptureRef(partition_key(entry.name, r, day), entry.name, r, day, group.name, frame.name))
+                refs.append(
+                    CaptureRef(partition_key(entry.name, r, day), entry.name, r, day, group.name, frame.name)
+                )
     seen: dict[str, str] = {}
     for ref in refs:
         if ref.key in seen:
-            raise InputError(root / ref.relpath, None, f"partition key {ref.key} collides with {seen[ref.key]}")
+            raise InputError(
+                root / ref.relpath, None, f"partition key {ref.key} collides with {seen[ref.key]}"
+            )
         seen[ref.key] = ref.relpath
     return refs, problems
 

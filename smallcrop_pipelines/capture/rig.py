@@ -57,9 +57,7 @@ class StereoRig:
     @property
     def K(self) -> np.ndarray:  # noqa: N802 - the usual name of the matrix
         """(3, 3) float64 intrinsic matrix of the rectified left camera."""
-        return np.array(
-            [[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]], dtype=np.float64
-        )
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]], dtype=np.float64)
 
     def depth_m(self, disparity_px: float) -> float:
         """Depth in metres of a disparity in px (``inf`` when the shifted disparity is <= 0)."""
@@ -244,4 +242,6 @@ def find_rig_file(folder: str | Path, root: str | Path) -> Path:
         if current == root or current.parent == current:
             break
         current = current.parent
-    raise InputError(folder / RIG_FILENAME, None, f"no {RIG_FILENAME} in this folder or above it up to {root}")
+    raise InputError(
+        folder / RIG_FILENAME, None, f"no {RIG_FILENAME} in this folder or above it up to {root}"
+    )

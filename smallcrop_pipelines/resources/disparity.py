@@ -27,6 +27,7 @@ from smallcrop_pipelines.capture.rig import StereoRig
 from smallcrop_pipelines.errors import InputError
 from smallcrop_pipelines.stereo.disparity import (
     DEPTH_TOLERANCE,
+    MIN_TEXTURE_SNR,
     depth_range_m,
     sgbm_disparity,
     working_range_px,
@@ -87,7 +88,10 @@ class SgbmDisparity(DisparityBackend):
 
     The search range follows from the rig and one working distance
     (:func:`~smallcrop_pipelines.stereo.disparity.depth_range_m`): depths within
-    ``±depth_tolerance`` of it; disparities outside that range are NaN.
+    ``±depth_tolerance`` of it; disparities outside that range are NaN. So are pixels without
+    texture above the image's noise (``min_texture_snr``, default
+    :data:`~smallcrop_pipelines.stereo.disparity.MIN_TEXTURE_SNR`; ``None`` turns this off): on
+    flash captures with a black background, SGBM otherwise "matches" the background's noise.
     """
 
     working_distance_m: float = Field(
@@ -101,6 +105,14 @@ class SgbmDisparity(DisparityBackend):
         default=2, description="Match at 1/downscale resolution (2: ~0.15 s for 1440×1080 at 0.2 m, 2 cores)."
     )
     block_size_px: int = Field(default=5, description="Odd SGBM block size in px of the matched image.")
+    min_texture_snr: float | None = Field(
+        default=MIN_TEXTURE_SNR,
+        description=(
+            "Invalidate pixels whose grey-level std over 4 matching blocks of the matched image is "
+            "below this many times its noise std (estimated from the left image; at least 1 DN); "
+            "null keeps every SGBM match."
+        ),
+    )
 
     def compute(
         self,
@@ -120,6 +132,7 @@ class SgbmDisparity(DisparityBackend):
             num_disparities=num_d,
             block_size_px=self.block_size_px,
             downscale=self.downscale,
+            min_texture_snr=self.min_texture_snr,
         )
 
     def describe(self) -> dict[str, Any]:
@@ -132,6 +145,7 @@ class SgbmDisparity(DisparityBackend):
             "depth_tolerance": self.depth_tolerance,
             "downscale": self.downscale,
             "block_size_px": self.block_size_px,
+            "min_texture_snr": self.min_texture_snr,
             "opencv": cv2.__version__,
         }
 

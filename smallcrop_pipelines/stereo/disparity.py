@@ -10,6 +10,11 @@ The search range is the one free parameter that matters for close-range crop ste
 distance into a depth band by a relative rule, and :func:`disparity_range_px` turns a depth band
 into OpenCV's ``(min_disparity, num_disparities)``.
 
+Textureless regions: block matching on pure sensor noise still finds "matches" that pass OpenCV's
+uniqueness and left-right checks. :func:`sgbm_disparity` therefore invalidates, by default,
+pixels whose neighbourhood (four matching blocks) is not textured well above the image's own noise
+(``min_texture_snr``; the noise level comes from :func:`estimate_noise_dn`).
+
 No Dagster here: the resource :mod:`smallcrop_pipelines.resources.disparity` wraps these functions.
 """
 
@@ -41,6 +46,31 @@ SGBM_MODES = {
 #: image) smaller than this many *full-resolution* px are set invalid (about 20 × 20 px).
 _SPECKLE_AREA_PX = 400
 _SPECKLE_RANGE = 2
+
+#: Default ``min_texture_snr`` of :func:`sgbm_disparity`: a pixel keeps its disparity only where
+#: the grey-level standard deviation of the matched image around it is at least this many times
+#: that image's noise std (see :func:`sgbm_disparity` for the measurements behind it).
+MIN_TEXTURE_SNR = 2.0
+
+#: Lowest texture threshold in DN, whatever the noise estimate: one 8-bit quantisation step. An
+#: image whose noise is clipped away (a black background at 0 DN) or quantised to nothing
+#: estimates a noise near 0, and a block varying by less than 1 DN carries no usable texture.
+TEXTURE_FLOOR_DN = 1.0
+
+#: Side of the texture window in matching blocks: the grey-level std is taken over
+#: ``TEXTURE_WINDOW_BLOCKS * block_size_px`` px of the matched image (made odd), because
+#: semi-global matching carries a disparity a few blocks into a textureless region from the
+#: texture around it (see :func:`sgbm_disparity`).
+TEXTURE_WINDOW_BLOCKS = 4
+
+#: Share of an image's pixels, those of lowest gradient, on which :func:`estimate_noise_dn`
+#: measures the noise.
+NOISE_SAMPLE_SHARE = 0.10
+
+#: Immerkær's noise kernel, ``2 (L2 - L1)`` of two discrete Laplacians = the outer product of two
+#: second differences ``[1, -2, 1]``: blind to any ``f(x) + g(y)`` (planes included); for white
+#: noise of std σ its response has std 6σ.
+_IMMERKAER_KERNEL = np.array([[1, -2, 1], [-2, 4, -2], [1, -2, 1]], dtype=np.float32)
 
 
 def depth_range_m(working_distance_m: float, depth_tolerance: float = DEPTH_TOLERANCE) -> tuple[float, float]:
@@ -145,6 +175,102 @@ def _check_image(name: str, image: object) -> np.ndarray:
     return image
 
 
+def _grey(image: np.ndarray) -> np.ndarray:
+    return image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+
+
+def estimate_noise_dn(image: np.ndarray) -> float:
+    """Standard deviation (DN) of the white sensor noise of an image, from the image alone.
+
+    Immerkær's fast estimator (J. Immerkær, "Fast noise variance estimation", CVIU 64, 1996):
+    the response ``r`` of the 3 × 3 kernel ``[[1, -2, 1], [-2, 4, -2], [1, -2, 1]]`` has std
+    ``6σ`` on white noise and is nearly blind to smooth intensity, so
+    ``σ = sqrt(π/2) · mean|r| / 6``. As proposed by Tai & Yang (2008), the mean is taken over the
+    most homogeneous pixels only, the :data:`NOISE_SAMPLE_SHARE` (10 %) of lowest Sobel gradient
+    ``|Gx| + |Gy|``, so that edges and texture do not count as noise; on Gaussian noise the odd
+    Sobel kernels are uncorrelated with the even Immerkær one, so the selection does not bias
+    the estimate. The outer one-pixel frame is left out; RGB images are converted to grey first.
+
+    Measured (σ added to 8-bit images, which then also carry ``1/12`` DN² of rounding):
+    a flat image recovers ``sqrt(σ² + 1/12)`` within 3 % for σ = 1–3 DN (−5 % at 0.5 DN); smooth
+    textures (random values 40–215 DN upsampled 4–16× bicubically) + 1.5 DN: 1.51–1.56 for
+    1.53; Middlebury Motorcycle (quarter size; 0.74 DN alone) + 2 DN: 2.24 for 2.13. It over-
+    estimates on texture that is rough at the pixel scale everywhere (random values upsampled
+    only 2×: 7.6 for 1.5 DN), and where the most homogeneous tenth of the image is clipped (a
+    black flash background) it measures the clipped noise there (about 0.55 DN in the
+    simulator's 1 DN captures), which is the noise that a block matcher would match there.
+
+    Args:
+        image: (H, W) grey or (H, W, 3) RGB uint8 image.
+
+    Returns:
+        σ in DN (0.0 for images with fewer than 3 rows or columns).
+
+    Raises:
+        ValueError: not a uint8 grey or RGB image.
+    """
+    grey = _grey(_check_image("image", image))
+    if min(grey.shape) < 3:
+        return 0.0
+    grad = np.abs(cv2.Sobel(grey, cv2.CV_16S, 1, 0))
+    grad += np.abs(cv2.Sobel(grey, cv2.CV_16S, 0, 1))  # <= 2 * 4 * 255, fits int16
+    grad = grad[1:-1, 1:-1].view(np.uint16)
+    hist = cv2.calcHist([grad], [0], None, [2041], [0, 2041]).ravel()
+    cum = np.cumsum(hist)
+    limit = int(np.searchsorted(cum, NOISE_SAMPLE_SHARE * cum[-1]))
+    homogeneous = (grad <= limit).view(np.uint8)
+    response = np.abs(cv2.filter2D(grey, cv2.CV_16S, _IMMERKAER_KERNEL)[1:-1, 1:-1])
+    mean_abs = cv2.mean(response, mask=homogeneous)[0]
+    return float(math.sqrt(math.pi / 2) * mean_abs / 6.0)
+
+
+def local_std_dn(image: np.ndarray, window_px: int) -> np.ndarray:
+    """(H, W) float32 grey-level standard deviation over the ``window_px`` square around each pixel.
+
+    Two box filters (mean and mean square; mirrored border); RGB images are converted to grey.
+    """
+    grey = _grey(_check_image("image", image))
+    window = _check_int("window_px", window_px, minimum=1)
+    return np.sqrt(np.maximum(_local_variance(grey, window), 0.0))
+
+
+def texture_window_px(block_size_px: int) -> int:
+    """Side (px of the matched image, odd) of the window over which ``sgbm_disparity`` measures
+    texture: :data:`TEXTURE_WINDOW_BLOCKS` matching blocks, ``4 · block_size_px`` rounded up to
+    odd (21 px for the default block, i.e. 42 full-resolution px at ``downscale=2``)."""
+    return (TEXTURE_WINDOW_BLOCKS * block_size_px) | 1
+
+
+def matched_noise_dn(noise_dn: float, factor_x: float, factor_y: float) -> float:
+    """Noise std (DN) of an image after ``cv2.INTER_AREA`` downscaling by ``factor_x × factor_y``.
+
+    Area averaging of white noise over ``factor_x · factor_y`` px divides its std by
+    ``sqrt(factor_x · factor_y)``; rounding the result to 8 bits adds ``1/12`` DN² of variance.
+    Factors of 1 return ``noise_dn`` unchanged (no resampling, no rounding).
+    """
+    if factor_x == 1 and factor_y == 1:
+        return float(noise_dn)
+    return float(math.sqrt(noise_dn * noise_dn / (factor_x * factor_y) + 1.0 / 12.0))
+
+
+def _local_variance(grey: np.ndarray, window: int) -> np.ndarray:
+    size = (window, window)
+    mean = cv2.boxFilter(grey, cv2.CV_32F, size, borderType=cv2.BORDER_REFLECT)
+    variance = cv2.sqrBoxFilter(grey, cv2.CV_32F, size, borderType=cv2.BORDER_REFLECT)
+    cv2.multiply(mean, mean, dst=mean)
+    return cv2.subtract(variance, mean, dst=variance)
+
+
+def _check_snr(value: object) -> float | None:
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
+        raise ValueError(f"min_texture_snr must be a number > 0 or None (got {value!r})")
+    if not (math.isfinite(value) and value > 0):
+        raise ValueError(f"min_texture_snr must be a finite number > 0 or None (got {value!r})")
+    return float(value)
+
+
 def _check_int(name: str, value: object, *, minimum: int | None = None) -> int:
     if isinstance(value, bool) or not isinstance(value, int | np.integer):
         raise ValueError(f"{name} must be an integer (got {value!r})")
@@ -164,6 +290,7 @@ def sgbm_disparity(
     mode: str = "3way",
     uniqueness_ratio: int = 10,
     full_width: bool = True,
+    min_texture_snr: float | None = MIN_TEXTURE_SNR,
 ) -> np.ndarray:
     """Left-image disparity of a rectified pair by OpenCV's semi-global block matching.
 
@@ -202,9 +329,45 @@ def sgbm_disparity(
       replicated border would keep most of them, extrapolated). On Middlebury this halves
       bad-2.0 (14.3 % → 6.5 %) at equal accuracy of the valid pixels (3.7 % → 3.6 %), for
       about (W + D) / W the time.
+    * ``min_texture_snr=2.0`` (:data:`MIN_TEXTURE_SNR`): a pixel is invalid where the
+      grey-level std of the matched (downscaled) left image over a ``w × w`` window,
+      ``w =`` :func:`texture_window_px` ``= 4 · block_size_px`` (odd; 21 px of the matched
+      image = 42 full-resolution px by default), is below ``max(min_texture_snr · σ_m, 1 DN)``.
+      ``σ_m`` is the matched image's noise, :func:`matched_noise_dn` of the full-resolution left
+      image's noise from :func:`estimate_noise_dn` (area averaging divides white noise by the
+      factor, rounding adds 1/12 DN²); 1 DN is :data:`TEXTURE_FLOOR_DN`. Block matching on
+      pure noise finds "matches" that pass the uniqueness and left-right checks: on 12
+      simulated flash captures (``smallcrop_pipelines.sim``, 1440 × 1080, working distance
+      0.27 m, 10 of them with a black background; ``benchmarks/stereo_sgbm.py --sim 12``)
+      39 % of the background pixels got a disparity, 6.5 % with the filter (4.5–8.4 % per
+      capture; 95 % of them within 22 px of an object, all within 30 px), while the surface
+      pixels whose true match is in range and in the image stay valid (95.5 % → 95.4 %; within
+      1 px of the truth: 86.9 % → 86.8 %). Rendered again with 2.5 DN noise (clipped at black)
+      and with 2 DN on an 8 DN pedestal: background 31 % → 6.6 % and 26 % → 6.3 %, surfaces
+      within 0.2 points.
+      The window is four blocks, not one, because SGBM correctly carries disparities a few
+      blocks into uniform regions beside texture: on Middlebury Motorcycle (quarter size,
+      ``σ`` = 0.74 DN) at full resolution a one-block window leaves 11 % of the non-occluded
+      pixels invalid instead of 3 % (bad-2.0 6.5 % → 14.5 %, the removed pixels as accurate as
+      the kept ones); four blocks leave 3.5 % (bad-2.0 6.9 %; at ``downscale=2`` bad-2.0 stays
+      9.46 %). One block would leave 1.6 % of the simulated background valid instead of 6.5 %:
+      the difference is the band beside objects that the wider window keeps. Measuring on the
+      matched image rather than at full resolution keeps weak texture that SGBM does match
+      (a low-contrast plane under 1.5 DN noise per channel, matched 100 % correctly at
+      ``downscale=2``: 96 % kept, none with the same rule at full resolution), at equal numbers
+      elsewhere.
+      ``min_texture_snr`` from 1.5 to 3 changes the simulated background and surface numbers
+      by under 0.5 points (the std of pure noise over ≥ 441 px is ``σ`` within a few %); 2
+      tolerates a noise estimate up to half too low (spatially correlated noise) and is the
+      largest value that keeps Middlebury's full-resolution bad-2.0 within 0.5 points (2.5:
+      8.1 %). Cost: a noise estimate at full resolution and two box filters on the matched
+      image, about 8 ms at 1440 × 1080 (the benchmark's fruitlet case: 0.17–0.26 s with or
+      without it on the shared 2-core machine). ``None``: no filter, OpenCV's matches exactly
+      as before.
 
     Colour (RGB) and grey inputs are both accepted; colour uses all three channels in the
-    matching cost (bad-2.0 6.5 % vs 6.8 % grey on Middlebury, 1.2–1.7× the time).
+    matching cost (bad-2.0 6.5 % vs 6.8 % grey on Middlebury, 1.2–1.7× the time); the texture
+    filter works on the grey image (``cv2.COLOR_RGB2GRAY``).
 
     Args:
         left, right: rectified (H, W) grey or (H, W, 3) RGB uint8 images of the same shape.
@@ -216,17 +379,20 @@ def sgbm_disparity(
         mode: ``"3way"``, ``"hh4"``, ``"sgbm"`` or ``"hh"`` (see :data:`SGBM_MODES`).
         uniqueness_ratio: percent margin by which the best cost must beat the second best.
         full_width: also match the left band OpenCV leaves out (see above).
+        min_texture_snr: invalidate pixels whose texture is below this many times the matched
+            image's noise (see above), a finite number > 0; ``None`` disables the filter.
 
     Returns:
         (H, W) float32 disparity in px of the full-resolution left image, NaN where invalid:
-        OpenCV's invalid value, and any value outside
-        ``[min_disparity_px, min_disparity_px + num_disparities - 1]``.
+        OpenCV's invalid value, any value outside
+        ``[min_disparity_px, min_disparity_px + num_disparities - 1]``, and (unless
+        ``min_texture_snr is None``) pixels without texture above the noise.
 
     Raises:
         ValueError: naming the argument: non-uint8 or non-image arrays, left/right shapes
             differ, ``num_disparities`` not a positive multiple of 16, ``min_disparity_px`` not
             within ± the image width, even or out-of-range ``block_size_px``, ``downscale < 1``,
-            unknown ``mode``.
+            unknown ``mode``, ``min_texture_snr`` not a number > 0 or None.
     """
     left = _check_image("left", left)
     right = _check_image("right", right)
@@ -243,6 +409,7 @@ def sgbm_disparity(
     if mode not in SGBM_MODES:
         raise ValueError(f"mode must be one of {sorted(SGBM_MODES)} (got {mode!r})")
     uniqueness = _check_int("uniqueness_ratio", uniqueness_ratio, minimum=0)
+    snr = _check_snr(min_texture_snr)
 
     height, width = left.shape[:2]
     max_d = min_d + num_d - 1
@@ -261,6 +428,13 @@ def sgbm_disparity(
     sx = width / size[0]  # exact factor between full-resolution and matched disparities
     lo = max(math.floor(min_d / sx), 1 - size[0])  # OpenCV needs minDisparity > -width
     num = 16 * math.ceil((math.ceil(max_d / sx) - lo + 1) / 16)
+
+    weak = None
+    if snr is not None:  # texture of the image that is matched (before its padding)
+        noise = matched_noise_dn(estimate_noise_dn(left), sx, height / size[1])
+        threshold = max(snr * noise, TEXTURE_FLOOR_DN)
+        variance = _local_variance(_grey(small_l), texture_window_px(block))
+        weak = variance < np.float32(threshold * threshold)
 
     pad = max(0, lo + num) if full_width else 0
     if pad:
@@ -284,6 +458,8 @@ def sgbm_disparity(
     raw = matcher.compute(small_l, small_r)[:, pad:]
     disp = raw.astype(np.float32) * np.float32(1.0 / 16.0)
     disp[raw < lo * 16] = np.nan  # OpenCV marks invalid pixels with (minDisparity - 1) * 16
+    if weak is not None:
+        disp[weak] = np.nan
     if scale > 1:
         disp = cv2.resize(disp * np.float32(sx), (width, height), interpolation=cv2.INTER_LINEAR)
     with np.errstate(invalid="ignore"):

@@ -71,7 +71,11 @@ def test_materialize_recovers_plane_depth_and_is_idempotent(capture_root, tmp_pa
     assert len(again) == 1
     assert len(tables.read("captures")) == 1
     assert again.drop(columns=["disparity_s"]).equals(rows.drop(columns=["disparity_s"]))
-    assert tables.read("captures").drop(columns=["registered_at"]).equals(first_rows.drop(columns=["registered_at"]))
+    assert (
+        tables.read("captures")
+        .drop(columns=["registered_at"])
+        .equals(first_rows.drop(columns=["registered_at"]))
+    )
     np.testing.assert_array_equal(arrays.read_array("disparities", ref.key, "disparity_px"), first_disp)
     assert arrays.partitions("disparities") == [ref.key]
 
@@ -92,7 +96,11 @@ def test_incremental_runs_only_new_or_changed(capture_root, tmp_path):
     out = tmp_path / "out"
     messages: list[str] = []
     first = run_captures(capture_root, out, progress=messages.append)
-    assert sorted(first.succeeded) == ["fruitlets/2024-05-01/c1", "fruitlets/2024-05-01/c2", "sorghum/p01/f000"]
+    assert sorted(first.succeeded) == [
+        "fruitlets/2024-05-01/c1",
+        "fruitlets/2024-05-01/c2",
+        "sorghum/p01/f000",
+    ]
     assert first.failed == []
     arrays, tables = stores(out)
     assert len(tables.read("stereo_frames")) == 3
@@ -156,7 +164,9 @@ def test_bad_input_fails_alone_and_keeps_earlier_results(capture_root, tmp_path,
     rows = tables.read("stereo_frames").sort_values("capture_key").reset_index(drop=True)
 
     corrupt(capture_root, victim, how)
-    write_plane_capture(capture_root / "fruitlets" / "2024-05-04" / "c9", 0.24, seed=4)  # a good one beside it
+    write_plane_capture(
+        capture_root / "fruitlets" / "2024-05-04" / "c9", 0.24, seed=4
+    )  # a good one beside it
     summary = run_captures(capture_root, out, progress=lambda m: None)
     assert summary.succeeded == ["fruitlets/2024-05-04/c9"]
     assert [f[0] for f in summary.failed] == [victim]

@@ -18,7 +18,15 @@ from smallcrop_pipelines.capture.rig import (
 )
 from smallcrop_pipelines.errors import InputError
 
-RECTIFIED = {"width": 1440, "height": 1080, "fx": 1750.0, "fy": 1750.0, "cx": 720.0, "cy": 540.0, "baseline_m": 0.06}
+RECTIFIED = {
+    "width": 1440,
+    "height": 1080,
+    "fx": 1750.0,
+    "fy": 1750.0,
+    "cx": 720.0,
+    "cy": 540.0,
+    "baseline_m": 0.06,
+}
 
 
 def unrectified_dict() -> dict:

@@ -19,6 +19,7 @@ from smallcrop_pipelines.resources.disparity import (
     TorchScriptDisparity,
 )
 from smallcrop_pipelines.stereo.datasets import read_middlebury_calib, read_pfm
+from smallcrop_pipelines.stereo.disparity import MIN_TEXTURE_SNR, sgbm_disparity, working_range_px
 from tests.stereo.synthetic import plane_pair
 
 MB = Path(__file__).resolve().parents[1] / "data" / "middlebury2014_motorcycle_Q"
@@ -56,6 +57,42 @@ class TestSgbmBackend:
     def test_describe(self):
         info = SgbmDisparity().describe()
         assert info["name"] == "sgbm" and info["working_distance_m"] == 0.3 and info["downscale"] == 2
+        assert info["min_texture_snr"] == MIN_TEXTURE_SNR == 2.0
+        assert SgbmDisparity(min_texture_snr=None).describe()["min_texture_snr"] is None
+        assert SgbmDisparity(min_texture_snr=3.0).describe()["min_texture_snr"] == 3.0
+
+    def test_texture_filter(self):
+        # pure noise on a dark constant (a flash photo's background): the default invalidates it,
+        # None passes the configuration through to sgbm_disparity and keeps OpenCV's "matches"
+        rng = np.random.default_rng(7)
+        left, right = (
+            np.clip(np.rint(10 + rng.normal(0, 1.5, (360, 480, 3))), 0, 255).astype(np.uint8)
+            for _ in range(2)
+        )
+        lo, num = working_range_px(RIG, 0.25)
+        off = SgbmDisparity(working_distance_m=0.25, min_texture_snr=None).compute(left, right, RIG)
+        expected = sgbm_disparity(left, right, min_disparity_px=lo, num_disparities=num, min_texture_snr=None)
+        assert off.tobytes() == expected.tobytes()
+        assert np.isfinite(off).mean() > 0.05
+        assert np.isfinite(SgbmDisparity(working_distance_m=0.25).compute(left, right, RIG)).mean() < 0.002
+        with pytest.raises(ValueError, match="min_texture_snr"):
+            SgbmDisparity(min_texture_snr=-1.0).compute(left, right, RIG)
+
+    def test_texture_filter_off_in_a_dagster_run(self):
+        left, right, truth = plane_pair(RIG, 0.25, seed=4)
+
+        @dg.asset
+        def described(disparity: DisparityBackend) -> dg.MaterializeResult:
+            disp = disparity.compute(left, right, RIG)
+            return dg.MaterializeResult(
+                metadata={"valid": float(np.isfinite(disp).mean()), **disparity.describe()}
+            )
+
+        backend = SgbmDisparity(working_distance_m=0.25, min_texture_snr=None)
+        result = dg.materialize([described], resources={"disparity": backend})
+        assert result.success
+        meta = result.asset_materializations_for_node("described")[0].metadata
+        assert meta["valid"].value > 0.6 and meta["min_texture_snr"].value is None
 
     def test_bad_input(self):
         img = np.zeros((360, 480, 3), dtype=np.uint8)
@@ -114,14 +151,16 @@ class TestSgbmOnMiddlebury:
 
     def test_full_resolution(self):
         bad_all, bad_valid, invalid = _middlebury_bad2(downscale=1)
-        # measured: bad_all 0.0652, bad_valid 0.0360, invalid 0.0303
+        # measured: bad_all 0.0694, bad_valid 0.0361, invalid 0.0345 (without the texture filter,
+        # min_texture_snr=None: 0.0652, 0.0360, 0.0303)
         assert bad_all < 0.075
         assert bad_valid < 0.045
         assert invalid < 0.04
 
     def test_half_resolution(self):
         bad_all, bad_valid, invalid = _middlebury_bad2(downscale=2)
-        # measured: bad_all 0.0946, bad_valid 0.0616, invalid 0.0352 (matching a 370 x 248 pair)
+        # measured: bad_all 0.0946, bad_valid 0.0616, invalid 0.0352 (matching a 370 x 248 pair),
+        # the same without the texture filter
         assert bad_all < 0.105
         assert bad_valid < 0.07
         assert invalid < 0.045

@@ -1,17 +1,27 @@
-"""Disparity ranges and SGBM: hand-computed ranges, bad input, shapes, a plane at known depth."""
+"""Disparity ranges and SGBM: hand-computed ranges, bad input, shapes, a plane at known depth,
+the noise estimate and the texture filter (pure noise, noisy and weak texture, the exact rule)."""
 
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
 from smallcrop_pipelines.capture.rig import StereoRig
+from smallcrop_pipelines.stereo import disparity as disparity_module
 from smallcrop_pipelines.stereo.disparity import (
+    MIN_TEXTURE_SNR,
+    TEXTURE_FLOOR_DN,
     depth_range_m,
     disparity_range_px,
+    estimate_noise_dn,
+    local_std_dn,
+    matched_noise_dn,
     sgbm_disparity,
+    texture_window_px,
     working_range_px,
 )
 from smallcrop_pipelines.stereo.reproject import depth_from_disparity
@@ -181,3 +191,176 @@ class TestSgbmPlane:
         # columns < 100 have their match outside the right image (u < d): they must stay invalid
         # (measured with the mirrored padding: 0.04 % / 0.4 % valid; a replicated border: 4 % / 93 %)
         assert np.isfinite(disp[:, :100]).mean() < 0.02
+
+
+# --------------------------------------------------------------------------- texture filter
+
+
+def _noisy(image: np.ndarray, sigma: float, seed: int) -> np.ndarray:
+    """``image`` + white Gaussian noise of std ``sigma`` DN, rounded and clipped to uint8."""
+    rng = np.random.default_rng(seed)
+    noisy = np.asarray(image, dtype=np.float64) + rng.normal(0.0, sigma, np.shape(image))
+    return np.clip(np.rint(noisy), 0, 255).astype(np.uint8)
+
+
+def _smooth_texture(shape: tuple[int, int], seed: int, up: int = 8) -> np.ndarray:
+    """Random values in 40..215 DN upsampled ``up``x bicubically: texture, not pixel noise."""
+    rng = np.random.default_rng(seed)
+    h, w = shape
+    coarse = rng.uniform(40, 215, (h // up + 3, w // up + 3)).astype(np.float32)
+    return cv2.resize(coarse, None, fx=up, fy=up, interpolation=cv2.INTER_CUBIC)[:h, :w]
+
+
+def _low_contrast(image: np.ndarray, contrast: float, sigma: float, seed: int) -> np.ndarray:
+    """``100 + contrast * (image - 128)`` plus noise: the same texture, weaker."""
+    return _noisy(100.0 + contrast * (image.astype(np.float64) - 128.0), sigma, seed)
+
+
+class TestNoiseEstimate:
+    @pytest.mark.parametrize("sigma", [1.0, 1.5, 3.0])
+    def test_flat_image(self, sigma):
+        image = _noisy(np.full((300, 400), 100.0), sigma, seed=0)
+        # the rounding to 8 bits adds 1/12 DN^2 (measured within 3 %)
+        assert estimate_noise_dn(image) == pytest.approx(math.sqrt(sigma**2 + 1 / 12), rel=0.1)
+
+    @pytest.mark.parametrize("sigma", [1.5, 3.0])
+    def test_textured_image_plus_known_noise(self, sigma):
+        texture = _smooth_texture((300, 400), seed=1)
+        assert estimate_noise_dn(np.rint(texture).astype(np.uint8)) < 0.5  # texture is not noise
+        assert np.std(texture) > 10 * sigma  # ... though it is far stronger than the noise
+        assert estimate_noise_dn(_noisy(texture, sigma, seed=2)) == pytest.approx(sigma, rel=0.2)
+
+    def test_middlebury_plus_known_noise(self):
+        from smallcrop_pipelines.capture.frames import read_image
+
+        mb = Path(__file__).resolve().parents[1] / "data" / "middlebury2014_motorcycle_Q" / "im0.png"
+        grey = cv2.cvtColor(read_image(mb), cv2.COLOR_RGB2GRAY)
+        assert estimate_noise_dn(grey) < 1.0  # a clean image (measured 0.74 DN)
+        assert estimate_noise_dn(_noisy(grey, 2.0, seed=3)) == pytest.approx(2.0, rel=0.2)  # 2.24
+
+    def test_rgb_is_measured_in_grey(self):
+        # independent noise per channel: the grey image's noise is sigma * |(0.299, 0.587, 0.114)|
+        rgb = _noisy(np.full((300, 400, 3), 100.0), 2.0, seed=4)
+        expected = math.sqrt((2.0 * math.hypot(0.299, 0.587, 0.114)) ** 2 + 2 / 12)  # two roundings
+        assert estimate_noise_dn(rgb) == pytest.approx(expected, rel=0.1)
+
+    def test_degenerate_and_bad_input(self):
+        assert estimate_noise_dn(np.zeros((2, 50), np.uint8)) == 0.0
+        assert estimate_noise_dn(np.full((50, 50), 7, np.uint8)) == 0.0
+        with pytest.raises(ValueError, match="image must be uint8"):
+            estimate_noise_dn(np.zeros((50, 50), np.float32))
+
+
+class TestTextureHelpers:
+    def test_window_and_matched_noise(self):
+        assert texture_window_px(5) == 21 and texture_window_px(3) == 13 and texture_window_px(1) == 5
+        assert matched_noise_dn(2.0, 1, 1) == 2.0  # no resampling
+        assert matched_noise_dn(2.0, 2, 2) == pytest.approx(math.sqrt(1.0 + 1 / 12))
+
+    def test_local_std(self):
+        checker = (np.indices((40, 40)).sum(axis=0) % 2 * 2).astype(np.uint8)  # 0/2 DN
+        std = local_std_dn(checker, 11)
+        assert std.shape == (40, 40) and std.dtype == np.float32
+        np.testing.assert_allclose(std[5:-5, 5:-5], 1.0, atol=1e-3)  # 61 vs 60 px of each
+        assert np.all(local_std_dn(np.full((20, 30, 3), 9, np.uint8), 5) == 0)
+
+
+class TestTextureFilter:
+    @pytest.mark.parametrize("downscale", [1, 2])
+    def test_pure_noise_is_not_matched(self, downscale):
+        # two independent noise images on a dark constant: nothing to match
+        left = _noisy(np.full((240, 320, 3), 10.0), 1.5, seed=5)
+        right = _noisy(np.full((240, 320, 3), 10.0), 1.5, seed=6)
+        args = {"min_disparity_px": 0, "num_disparities": 64, "downscale": downscale}
+        unfiltered = sgbm_disparity(left, right, min_texture_snr=None, **args)
+        filtered = sgbm_disparity(left, right, **args)
+        # measured: 11 % / 23 % "valid" without the filter, none with it
+        assert np.isfinite(unfiltered).mean() > 0.05
+        assert np.isfinite(filtered).mean() < 0.002
+
+    @pytest.mark.parametrize("downscale", [1, 2])
+    def test_noisy_textured_plane_keeps_its_pixels_and_depth(self, downscale):
+        clean_l, clean_r, truth = plane_pair(SMALL, 0.26, 0.34, seed=1)  # slanted, d = 132.5..99.9
+        left, right = _noisy(clean_l, 1.5, seed=7), _noisy(clean_r, 1.5, seed=8)
+        lo, num = working_range_px(SMALL, 2 / (1 / 0.26 + 1 / 0.34))
+        disp = sgbm_disparity(left, right, min_disparity_px=lo, num_disparities=num, downscale=downscale)
+        cols = np.arange(SMALL.width)[None, :]
+        matchable = (cols - truth >= 0) & (cols >= 4) & (cols < SMALL.width - 4)
+        valid = np.isfinite(disp) & matchable
+        assert valid.sum() >= 0.9 * matchable.sum()
+        depth = depth_from_disparity(disp, SMALL)
+        true_depth = SMALL.fx * SMALL.baseline_m / (truth + SMALL.doffs_px)
+        assert np.median(np.abs(depth[valid] / true_depth[valid] - 1)) < 0.005
+        assert np.median(np.abs(disp[valid] - truth[valid])) < 0.5
+
+    @pytest.mark.parametrize("sigma,kept", [(0.5, True), (1.5, True), (3.0, False)])
+    def test_threshold_follows_the_noise_of_the_matched_image(self, sigma, kept):
+        # one weak texture (3 % contrast) under three noise levels, matched at half resolution,
+        # where the area averaging halves the noise: SGBM matches all three; the filter keeps
+        # the texture while it is >= 2x the matched image's noise (a full-resolution window
+        # would drop it already at 1.5 DN: measured 0 % kept)
+        clean_l, clean_r, truth = plane_pair(SMALL, 0.3, seed=1)
+        left, right = (_low_contrast(im, 0.03, sigma, seed=s) for im, s in ((clean_l, 9), (clean_r, 10)))
+        lo, num = working_range_px(SMALL, 0.3)
+        args = {"min_disparity_px": lo, "num_disparities": num, "downscale": 2}
+        unfiltered = sgbm_disparity(left, right, min_texture_snr=None, **args)
+        filtered = sgbm_disparity(left, right, **args)
+        cols = np.arange(SMALL.width)[None, :]
+        matchable = (cols - truth >= 0) & (cols >= 4) & (cols < SMALL.width - 4)
+        assert (np.abs(unfiltered - truth) <= 1)[matchable].mean() > 0.95
+        kept_share = np.isfinite(filtered)[matchable].mean()
+        assert kept_share > 0.9 if kept else kept_share < 0.05
+
+    @pytest.mark.parametrize("sigma", [1.5, 0.0])
+    def test_rule_at_full_resolution(self, sigma):
+        # downscale=1: invalid exactly where the 4-block (21 px) std is below
+        # max(2 sigma_hat, 1 DN); sigma = 0 with a black left half: sigma_hat = 0, the 1 DN floor
+        clean_l, clean_r, _ = plane_pair(SMALL, 0.3, seed=3, grey=True)
+        left, right = _noisy(clean_l, sigma, seed=11), _noisy(clean_r, sigma, seed=12)
+        left[100:250, 250:400] = _noisy(np.full((150, 150), 60.0), sigma, seed=13)  # a flat patch
+        right[100:250, 136:286] = left[100:250, 250:400]  # at d = 114 px, as the plane
+        if sigma == 0.0:
+            left[:, :200] = 0
+            right[:, :200] = 0
+        noise = estimate_noise_dn(left)
+        threshold = max(MIN_TEXTURE_SNR * noise, TEXTURE_FLOOR_DN)
+        assert threshold == (TEXTURE_FLOOR_DN if sigma == 0 else pytest.approx(2 * noise))
+        lo, num = working_range_px(SMALL, 0.3)
+        args = {"min_disparity_px": lo, "num_disparities": num, "downscale": 1}
+        unfiltered = sgbm_disparity(left, right, min_texture_snr=None, **args)
+        filtered = sgbm_disparity(left, right, **args)
+        weak = local_std_dn(left, 21) < threshold
+        assert weak[120:230, 270:380].all() and weak.mean() < 0.5
+        np.testing.assert_array_equal(np.isnan(filtered), np.isnan(unfiltered) | weak)
+        kept = np.isfinite(filtered)
+        np.testing.assert_array_equal(filtered[kept], unfiltered[kept])
+
+    def test_none_disables_the_filter(self, monkeypatch):
+        left = _noisy(np.full((120, 160), 10.0), 1.5, seed=14)
+        right = _noisy(np.full((120, 160), 10.0), 1.5, seed=15)
+        args = {"min_disparity_px": 0, "num_disparities": 32, "downscale": 1}
+        filtered = sgbm_disparity(left, right, **args)
+
+        def boom(*args, **kwargs):
+            raise AssertionError("texture filter used with min_texture_snr=None")
+
+        monkeypatch.setattr(disparity_module, "estimate_noise_dn", boom)
+        monkeypatch.setattr(disparity_module, "_local_variance", boom)
+        unfiltered = sgbm_disparity(left, right, min_texture_snr=None, **args)
+        # the filter only ever removes pixels: what it keeps is OpenCV's value, bit for bit
+        kept = np.isfinite(filtered)
+        assert np.isfinite(unfiltered).sum() > 10 * max(1, kept.sum())
+        assert np.isfinite(unfiltered[kept]).all()
+        assert filtered[kept].tobytes() == unfiltered[kept].tobytes()
+
+    @pytest.mark.parametrize("bad", [0, 0.0, -1.0, math.nan, math.inf, True, "2"])
+    def test_bad_snr(self, bad):
+        img = np.zeros((40, 64), dtype=np.uint8)
+        with pytest.raises(ValueError, match="min_texture_snr"):
+            sgbm_disparity(img, img, min_disparity_px=0, num_disparities=16, min_texture_snr=bad)
+
+    def test_default(self):
+        import inspect
+
+        default = inspect.signature(sgbm_disparity).parameters["min_texture_snr"].default
+        assert default == MIN_TEXTURE_SNR == 2.0 and TEXTURE_FLOOR_DN == 1.0
