@@ -94,7 +94,8 @@ def test_calibrate_real_chessboard_then_rectified_rows_agree(tmp_path, capsys):
             continue
         crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 30, 0.01)
         corners = [
-            cv2.cornerSubPix(g, f[1], (5, 5), (-1, -1), crit).reshape(-1, 2) for g, f in zip(grey, found, strict=True)
+            cv2.cornerSubPix(g, f[1], (5, 5), (-1, -1), crit).reshape(-1, 2)
+            for g, f in zip(grey, found, strict=True)
         ]
         left_r = rectify_points(corners[0], "left", rect)
         right_r = rectify_points(corners[1], "right", rect)

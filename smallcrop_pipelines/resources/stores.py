@@ -3,12 +3,15 @@
 - :class:`ArrayStoreResource` -> :class:`~smallcrop_pipelines.storage.arrays.ArrayStore`
   (``OUT/smallcrop.zarr``, Zarr v3; a local folder or any fsspec URL).
 - :class:`TableStoreResource` -> :class:`~smallcrop_pipelines.storage.tables.TableStore`
-  (``OUT/smallcrop.duckdb``; a local file).
+  (``OUT/smallcrop.duckdb``, one DuckDB file, for a local ``OUT``; ``OUT/smallcrop.tables``, one
+  Parquet file per table partition, for an ``OUT`` on an object store — same interface).
 
 The resources hold configuration only and open nothing at start-up: every call opens what it
 needs and closes it again, so they are safe under the multiprocess executor. Assets that write
 tables should run in the concurrency pool ``duckdb_writer`` (DuckDB allows one writing process);
-that pool is declared where the assets are, not here.
+that pool is declared where the assets are, not here. The Parquet backend (an ``OUT`` on an
+object store) needs no pool — different partitions are different files — so there the pool only
+limits how many writers run at once; it can be given a large limit.
 """
 
 from __future__ import annotations
@@ -28,6 +31,10 @@ from smallcrop_pipelines.storage.tables import TableStore
 
 ARRAYS_NAME = "smallcrop.zarr"
 TABLES_NAME = "smallcrop.duckdb"
+"""The tables of a local ``OUT`` (CONTRACTS.md §6): one DuckDB file."""
+TABLES_URL_NAME = "smallcrop.tables"
+"""The tables of an ``OUT`` given as a URL (s3://, gs://, memory://...): a folder of Parquet files,
+one per table partition, that DuckDB queries (DuckDB cannot write its file on an object store)."""
 DUCKDB_WRITER_POOL = "duckdb_writer"
 """Name of the Dagster concurrency pool that serialises DuckDB writers."""
 
@@ -84,15 +91,21 @@ class ArrayStoreResource(dg.ConfigurableResource):
 
 
 class TableStoreResource(dg.ConfigurableResource):
-    """The result tables in one local DuckDB file.
+    """The result tables: one local DuckDB file, or Parquet files per partition on an object store.
 
-    Delegates to :class:`~smallcrop_pipelines.storage.tables.TableStore`. Run writing assets in
-    the concurrency pool ``duckdb_writer``.
+    Delegates to :class:`~smallcrop_pipelines.storage.tables.TableStore`, which picks the backend
+    from :attr:`path` (a local path: DuckDB file; any other fsspec URL: Parquet). Run writing
+    assets in the concurrency pool ``duckdb_writer`` (needed for the DuckDB file only).
     """
 
-    path: str = Field(description="Local DuckDB file, e.g. OUT/smallcrop.duckdb (object stores: not yet).")
+    path: str = Field(
+        description=(
+            "Local DuckDB file (OUT/smallcrop.duckdb), or an fsspec URL of a Parquet table store "
+            "(s3://bucket/OUT/smallcrop.tables, memory://name/smallcrop.tables)."
+        )
+    )
     lock_timeout_s: float = Field(
-        default=10.0, description="Seconds to retry while another process holds the file."
+        default=10.0, description="DuckDB file only: seconds to retry while another process holds the file."
     )
 
     @property
@@ -117,7 +130,7 @@ class TableStoreResource(dg.ConfigurableResource):
         return self.store.query(sql, params)
 
     def tables(self) -> list[str]:
-        """Tables in the file."""
+        """Tables in the store."""
         return self.store.tables()
 
 
@@ -125,12 +138,15 @@ def stores_for_out(out: str | os.PathLike[str]) -> dict[str, dg.ConfigurableReso
     """The two store resources of an output root, keyed as the assets expect them.
 
     Args:
-        out: the output root ``OUT`` (a local folder, or a URL for the arrays).
+        out: the output root ``OUT``: a local folder (a path or ``file://``), or an fsspec URL
+            (``s3://bucket/out``, ``memory://out``).
 
     Returns:
-        ``{"arrays": ArrayStoreResource(url=OUT/smallcrop.zarr),
-        "tables": TableStoreResource(path=OUT/smallcrop.duckdb)}``.
-        (A non-local ``OUT`` gives a table resource that refuses to open: tables need a local file.)
+        For a local ``OUT`` (absolute paths): ``{"arrays": ArrayStoreResource(url=OUT/smallcrop.zarr),
+        "tables": TableStoreResource(path=OUT/smallcrop.duckdb)}`` — the files of CONTRACTS.md §6.
+        For a URL: ``OUT/smallcrop.zarr`` and ``OUT/smallcrop.tables``, the Parquet table store
+        (DuckDB cannot write a database file on an object store; see
+        :mod:`~smallcrop_pipelines.storage.parquet_tables`).
     """
     text = os.fspath(out)
     if not text:
@@ -141,7 +157,7 @@ def stores_for_out(out: str | os.PathLike[str]) -> dict[str, dg.ConfigurableReso
         arrays_url, tables_path = str(local / ARRAYS_NAME), str(local / TABLES_NAME)
     else:
         arrays_url = str(root / ARRAYS_NAME)
-        tables_path = str(root / TABLES_NAME)
+        tables_path = str(root / TABLES_URL_NAME)
     return {
         "arrays": ArrayStoreResource(url=arrays_url),
         "tables": TableStoreResource(path=tables_path),

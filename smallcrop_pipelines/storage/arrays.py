@@ -140,15 +140,19 @@ def chunk_shape(shape: tuple[int, ...], itemsize: int) -> tuple[int, ...]:
 
 
 def _compressor(dtype: np.dtype) -> BloscCodec:
-    """Blosc + zstd: byte-shuffle for multi-byte numbers (floats with NaN, int32 labels),
-    bit-shuffle for booleans, none for single bytes (images)."""
+    """Blosc + zstd level 1: byte-shuffle for multi-byte numbers (floats with NaN, int32 labels),
+    bit-shuffle for booleans, none for single bytes (images).
+
+    Level 1, not 5: on a 1440×1080 stereo pair level 5 takes 0.34 s for 4.9 MB on the 2-core
+    machine, level 1 0.10 s for 6.1 MB (lz4: 0.07 s, 9.1 MB) — the write was most of the
+    ``rectified_frames`` step."""
     if dtype == np.bool_:
         shuffle = BloscShuffle.bitshuffle
     elif dtype.itemsize > 1:
         shuffle = BloscShuffle.shuffle
     else:
         shuffle = BloscShuffle.noshuffle
-    return BloscCodec(cname="zstd", clevel=5, shuffle=shuffle, typesize=dtype.itemsize)
+    return BloscCodec(cname="zstd", clevel=1, shuffle=shuffle, typesize=dtype.itemsize)
 
 
 def _host() -> str:
@@ -278,7 +282,14 @@ class _Backend:
         if self.local:
             with suppress(FileNotFoundError):
                 if os.path.isdir(path) and not os.path.islink(path):
-                    shutil.rmtree(path)
+                    # rename first, so the group vanishes from its name at once: rmtree deletes in
+                    # no particular order, and a reader that already opened the group could
+                    # otherwise find one array's chunks gone (read as fill values) and another's
+                    # still there, with the group's zarr.json (its token) not yet removed
+                    head, name = os.path.split(path)
+                    doomed = os.path.join(head, f"{_split(name)[0]}{_SEP}{_DEL}{_SEP}{_token()}")
+                    os.rename(path, doomed)
+                    shutil.rmtree(doomed)
                 else:
                     os.remove(path)
             return

@@ -1,19 +1,36 @@
-"""Table store: the result tables (CONTRACTS.md §6) in one DuckDB file, ``OUT/smallcrop.duckdb``.
+"""Table store: the result tables (CONTRACTS.md §6), addressed by a path or a URL.
 
-A partition's rows are replaced in one transaction (create/extend the table, delete the rows
-matching the partition key, insert the new rows): re-materialising replaces, never duplicates,
-and a failure anywhere rolls everything back and leaves the old rows.
+One interface, :class:`TableStore`, two backends chosen by the address:
 
-Concurrency: DuckDB lets one process open a file for writing, or any number of processes open it
-read-only, but not both at once. So every call here opens its own connection and closes it
-before returning; writers are serialised by the Dagster concurrency pool ``duckdb_writer``, not by
-locks in this module. A connection that finds the file locked by another process (a writer, or a
-reader while we want to write) is retried for up to ``lock_timeout_s`` and then fails with
-:class:`StoreLockedError`, which says so.
+- **A local path** (``OUT/smallcrop.duckdb``, a :class:`~pathlib.Path`, ``file://``): one DuckDB
+  file. A partition's rows are replaced in one transaction (create/extend the table, delete the
+  rows matching the partition key, insert the new rows): re-materialising replaces, never
+  duplicates, and a failure anywhere rolls everything back and leaves the old rows.
+- **Any other fsspec URL** (``s3://bucket/out/smallcrop.tables``, ``gs://...``, ``memory://...``
+  in tests; the filesystem's package must be installed): one Parquet file per (table, partition
+  key) on that store, ``<url>/<table>/<partition-id>.parquet``, written under a temporary name and
+  moved into place, and queried by DuckDB over the files. See
+  :mod:`~smallcrop_pipelines.storage.parquet_tables` for the layout and its guarantees. This is
+  the backend for many machines writing to one shared store.
 
-Tables need a local file for now: DuckDB cannot write a database file on an object store. (Many
-machines writing to one shared store would land rows as Parquet per partition and query them
-with DuckDB — not built yet.)
+Both backends validate rows with the same code (the same ``ValueError`` messages), store the same
+column types, and read through DuckDB, so :meth:`TableStore.read` and :meth:`TableStore.query`
+give the same frames for the same sequence of writes (tests pin this). Where they differ:
+
+- Concurrency. DuckDB file: DuckDB lets one process open a file for writing, or any number of
+  processes open it read-only, but not both at once. So every call here opens its own connection
+  and closes it before returning; writers are serialised by the Dagster concurrency pool
+  ``duckdb_writer``, not by locks in this module. A connection that finds the file locked by
+  another process (a writer, or a reader while we want to write) is retried for up to
+  ``lock_timeout_s`` and then fails with :class:`StoreLockedError`, which says so.
+  Parquet: no lock and no pool needed; different partitions may be written at the same time by
+  any number of processes and machines, and readers never block writers. Two writers of the
+  *same* partition race: the last move wins, whole (never a mix of the two).
+- Partition keys. DuckDB file: a key is a row predicate (delete the rows whose key columns equal
+  the key). Parquet: a key names one file, so every write and delete of a table must name the
+  same key columns (a ``ValueError`` says so otherwise).
+- A table whose partitions were all deleted still exists in a DuckDB file (with every column it
+  ever had); on Parquet it is gone (a registered table then reads as its registered columns).
 
 Types: registered tables (:data:`~smallcrop_pipelines.storage.schema.TABLES`) are created with
 their registered types; other tables and extra columns take the type DuckDB infers from the
@@ -27,15 +44,20 @@ Values are checked before anything is written (:func:`~smallcrop_pipelines.stora
 column_problem`): text into a number column, non-integral floats into an integer column, strings
 into a ``DATE`` and the like are refused with a ``ValueError`` naming table and column, instead
 of being cast (DuckDB would round 1.5 to 2).
+
+Queries are read-only: the DuckDB file is opened read-only; where a query runs on an in-memory
+connection (the Parquet backend, or a DuckDB path whose file does not exist yet) only ``SELECT``,
+``EXPLAIN``, ``PRAGMA`` and ``CALL`` statements are accepted.
 """
 
 from __future__ import annotations
 
 import os
 import time
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any, TypeVar
 
 import duckdb
 import pandas as pd
@@ -52,6 +74,16 @@ from smallcrop_pipelines.storage.schema import (
 _ROWS_VIEW = "_smallcrop_rows"
 _STAGE = "_smallcrop_stage"
 _LOCAL_PROTOCOLS = ("", "file", "local")
+_QUERY_STATEMENTS = frozenset(
+    {
+        duckdb.StatementType.SELECT,
+        duckdb.StatementType.EXPLAIN,
+        duckdb.StatementType.PRAGMA,
+        duckdb.StatementType.CALL,
+    }
+)
+
+_T = TypeVar("_T")
 
 
 class StoreLockedError(RuntimeError):
@@ -64,36 +96,206 @@ def _q(name: str) -> str:
 
 
 class TableStore:
-    """Result tables in one local DuckDB file.
+    """Result tables in one local DuckDB file, or as Parquet files on an fsspec store.
 
     Args:
-        path: the database file (``"OUT/smallcrop.duckdb"``, a :class:`~pathlib.Path` or a
-            ``file://`` URL). It and its folder are created on the first write.
-        lock_timeout_s: how long to keep retrying while another process holds the file.
+        path: where the tables live. A local path (``"OUT/smallcrop.duckdb"``, a
+            :class:`~pathlib.Path` or a ``file://`` URL): a DuckDB file, created with its folder on
+            the first write. Any other fsspec URL (``"s3://bucket/OUT/smallcrop.tables"``,
+            ``"memory://name/smallcrop.tables"``): a folder of Parquet files, one per partition
+            (see :mod:`~smallcrop_pipelines.storage.parquet_tables`); nothing is created before
+            the first write, and nothing is opened before the first call.
+        lock_timeout_s: DuckDB file only: how long to keep retrying while another process holds
+            the file (the Parquet backend takes no lock).
+        storage_options: Parquet backend only: passed to fsspec (endpoint, credentials...).
 
     Raises:
-        ValueError: ``path`` is not a local file (``s3://...``, ``memory://...``, ``:memory:``):
-            tables need a local file for now.
+        ValueError: an empty path, ``":memory:"`` (use ``memory://name`` for a throw-away store),
+            a negative ``lock_timeout_s``, or ``storage_options`` for a local path.
+
+    Attributes:
+        path: the DuckDB file (an absolute :class:`~pathlib.Path`), or the Parquet store's root
+            (a :class:`~upath.UPath`).
     """
 
-    def __init__(self, path: str | os.PathLike[str], *, lock_timeout_s: float = 10.0) -> None:
+    def __init__(
+        self,
+        path: str | os.PathLike[str],
+        *,
+        lock_timeout_s: float = 10.0,
+        storage_options: Mapping[str, Any] | None = None,
+    ) -> None:
         if not isinstance(path, str | os.PathLike) or not str(path):
-            raise ValueError(f"path must be a local DuckDB file path (got {path!r})")
+            raise ValueError(f"path must be a local DuckDB file path or a URL (got {path!r})")
         text = os.fspath(path)
-        upath = UPath(text) if text != ":memory:" else None
-        if upath is None or upath.protocol not in _LOCAL_PROTOCOLS:
+        if text == ":memory:":
             raise ValueError(
-                f"path must be a local file for the DuckDB tables (got {text!r}); tables on object "
-                "storage or in memory are not supported yet — give a local path such as "
-                "OUT/smallcrop.duckdb"
+                "path ':memory:' is not a table store: give a local DuckDB file such as "
+                "OUT/smallcrop.duckdb, or a URL such as memory://name/smallcrop.tables"
             )
         if lock_timeout_s < 0:
             raise ValueError(f"lock_timeout_s must be >= 0 (got {lock_timeout_s})")
-        self.path = Path(upath.path).absolute()
         self.lock_timeout_s = float(lock_timeout_s)
+        options = dict(storage_options or {})
+        upath = UPath(text)
+        if upath.protocol in _LOCAL_PROTOCOLS:
+            if options:
+                raise ValueError(f"storage_options are for URLs, not for the local file {text!r}")
+            self.path: Path | UPath = Path(upath.path).absolute()
+            self._backend: Any = _DuckDBFile(self.path, self.lock_timeout_s)
+        else:
+            from smallcrop_pipelines.storage.parquet_tables import ParquetTables
+
+            self.path = UPath(text, **options) if options else upath
+            self._backend = ParquetTables(self.path)
+
+    @property
+    def url(self) -> str:
+        """The normalised address: the DuckDB file's absolute path, or the Parquet store's URL."""
+        return str(self.path) if self.is_local else self._backend.url
+
+    @property
+    def is_local(self) -> bool:
+        """Whether the tables are a local DuckDB file (else Parquet files on an fsspec store)."""
+        return isinstance(self._backend, _DuckDBFile)
+
+    @property
+    def backend(self) -> str:
+        """``"duckdb"`` (one local file) or ``"parquet"`` (one file per partition on a store)."""
+        return "duckdb" if self.is_local else "parquet"
 
     def __repr__(self) -> str:
-        return f"TableStore({str(self.path)!r})"
+        return f"TableStore({self.url!r})"
+
+    # ----------------------------------------------------------------------------- writing
+
+    def replace_partition(self, table: str, rows: pd.DataFrame, key: Mapping[str, object]) -> int:
+        """Replace the rows of one partition of ``table`` by ``rows``, all or nothing.
+
+        DuckDB file, in one transaction: create the table if missing (registered types, else
+        inferred from ``rows``); add, as nullable columns, the registered columns an older table
+        lacks and the columns of ``rows`` the table lacks; delete the rows whose ``key`` columns
+        equal ``key`` (NULL-safe: a ``None`` key value matches NULL); insert ``rows``. Any error
+        rolls it all back. Parquet: the same checks and types against the table as its files
+        have it, then the partition's file is written under a temporary name and moved over the
+        old one; any error leaves the old file.
+
+        Args:
+            table: table name, ``[A-Za-z_][A-Za-z0-9_]*``.
+            rows: the partition's rows; column names are identifiers. For a registered table every
+                required column must be there (see :func:`~smallcrop_pipelines.storage.schema.
+                validate_rows`) — unless ``rows`` has no rows, which deletes the partition.
+            key: ``{column: value}``, at least one column; every row must carry exactly these
+                values (e.g. ``{"capture": "2021-05-18__a1b2"}``). Parquet: always the same
+                columns for one table.
+
+        Returns:
+            The number of rows inserted.
+
+        Raises:
+            ValueError: a bad name; a row that does not match ``key`` (naming the column); a
+                missing required column or a value that does not fit its column's type (naming
+                the table and column); Parquet: key columns other than the table's partitions
+                use. The table is unchanged then.
+            StoreLockedError: another process kept the DuckDB file locked.
+        """
+        check_identifier(table, "table")
+        if not isinstance(rows, pd.DataFrame):
+            raise ValueError(f"rows must be a pandas DataFrame (got {type(rows).__name__})")
+        key = _check_key(key)
+        if len(rows) == 0:
+            self._backend.delete(table, key)
+            return 0
+        _check_columns(rows)
+        for column in key:
+            if column not in rows.columns:
+                raise ValueError(f"table {table!r}: rows lack the key column {column!r}")
+        if table in TABLES:
+            validate_rows(table, rows)
+        return self._backend.replace(table, rows, key)
+
+    def delete_partition(self, table: str, key: Mapping[str, object]) -> int:
+        """Delete the rows of one partition (``key`` as in :meth:`replace_partition`).
+
+        Returns:
+            The number of rows deleted (0 when the table, the partition or the store does not
+            exist).
+        """
+        check_identifier(table, "table")
+        return self._backend.delete(table, _check_key(key))
+
+    # ----------------------------------------------------------------------------- reading
+
+    def read(self, table: str, where: Mapping[str, object] | None = None) -> pd.DataFrame:
+        """Rows of ``table`` (all, or those whose ``where`` columns equal the given values, NULL-safe).
+
+        Opens the DuckDB file read-only (Parquet: reads the table's files). A registered table
+        that does not exist yet (or no store at all) reads as an empty frame with the registered
+        columns; an unknown table as an empty frame without columns. Row order is not defined.
+
+        Raises:
+            ValueError: a bad name, or a ``where`` column the table does not have.
+            StoreLockedError: a writer kept the DuckDB file locked.
+        """
+        check_identifier(table, "table")
+        conditions = _check_key(where, argument="where", allow_empty=True)
+
+        def run(con: duckdb.DuckDBPyConnection) -> pd.DataFrame:
+            columns = _table_columns(con, table, schema="any")
+            if columns is None:
+                return pd.DataFrame()
+            sql = f"SELECT * FROM {_q(table)}"
+            params: list[object] = []
+            if conditions:
+                clause, params = _key_clause(table, conditions, columns, argument="where")
+                sql += f" WHERE {clause}"
+            return con.execute(sql, params).df()
+
+        return self._backend.reading(run, table=table)
+
+    def query(self, sql: str, params: Sequence[object] | Mapping[str, object] | None = None) -> pd.DataFrame:
+        """Run one read-only SQL query (``?`` or ``$name`` parameters) and return its result.
+
+        Every table of the store is there under its name (Parquet: a view over its files), and
+        registered tables not written yet are there, empty, with their registered columns, so a
+        query over them returns an empty frame with the right columns. Writes fail (read-only).
+
+        Raises:
+            duckdb.Error: the query is invalid, names an unknown table, or would write.
+            StoreLockedError: a writer kept the DuckDB file locked.
+        """
+        if not isinstance(sql, str) or not sql.strip():
+            raise ValueError(f"sql must be a non-empty string (got {sql!r})")
+
+        def run(con: duckdb.DuckDBPyConnection) -> pd.DataFrame:
+            if _in_memory(con):
+                _refuse_writes(con, sql)
+            return con.execute(sql, params if params is not None else []).df()
+
+        return self._backend.reading(run, sql=sql)
+
+    def tables(self) -> list[str]:
+        """Names of the tables stored, sorted ([] when nothing was written yet). Parquet: the
+        tables with at least one partition file."""
+        return self._backend.tables()
+
+    def row_counts(self) -> dict[str, int]:
+        """``{table: number of rows}`` for every stored table (for materialisation metadata)."""
+        return self._backend.row_counts()
+
+    def columns(self, table: str) -> dict[str, str]:
+        """``{column: DuckDB type}`` of a table as stored (registered columns when not written yet;
+        ``{}`` for an unknown table). Parquet: the union of the columns of its files."""
+        check_identifier(table, "table")
+        return self._backend.reading(lambda con: _table_columns(con, table, schema="any") or {}, table=table)
+
+
+class _DuckDBFile:
+    """The DuckDB-file backend of :class:`TableStore` (arguments already checked there)."""
+
+    def __init__(self, path: Path, lock_timeout_s: float) -> None:
+        self.path = path
+        self.lock_timeout_s = lock_timeout_s
 
     # ----------------------------------------------------------------------------- connections
 
@@ -127,62 +329,29 @@ class TableStore:
         finally:
             con.close()
 
-    @contextmanager
-    def _reader(self) -> Iterator[duckdb.DuckDBPyConnection]:
-        """A read-only connection in which every registered table exists: those not written yet
-        are empty temporary tables with the registered columns (in memory when there is no file)."""
+    def reading(
+        self,
+        run: Callable[[duckdb.DuckDBPyConnection], _T],
+        *,
+        table: str | None = None,
+        sql: str | None = None,
+    ) -> _T:
+        """``run(con)`` on a read-only connection in which every registered table exists: those not
+        written yet are empty temporary tables with the registered columns (in memory when there
+        is no file). ``table`` and ``sql`` are hints the Parquet backend uses to read only the
+        tables needed; here every table is there anyway."""
         if self.path.exists():
             context = self._connect(read_only=True)
         else:
             context = _memory_connection()
         with context as con:
             existing = set(_main_tables(con))
-            for name, columns in TABLES.items():
-                if name not in existing:
-                    ddl = ", ".join(f"{_q(c)} {t}" for c, t in columns.items())
-                    _run(con, f"CREATE TEMP TABLE {_q(name)} ({ddl})")
-            yield con
+            _create_empty(con, {name: columns for name, columns in TABLES.items() if name not in existing})
+            return run(con)
 
     # ----------------------------------------------------------------------------- writing
 
-    def replace_partition(self, table: str, rows: pd.DataFrame, key: Mapping[str, object]) -> int:
-        """Replace the rows of one partition of ``table`` by ``rows``, in one transaction.
-
-        In that transaction: create the table if missing (registered types, else inferred from
-        ``rows``); add, as nullable columns, the registered columns an older table lacks and the
-        columns of ``rows`` the table lacks; delete the rows whose ``key`` columns equal ``key``
-        (NULL-safe: a ``None`` key value matches NULL); insert ``rows``. Any error rolls it all back.
-
-        Args:
-            table: table name, ``[A-Za-z_][A-Za-z0-9_]*``.
-            rows: the partition's rows; column names are identifiers. For a registered table every
-                required column must be there (see :func:`~smallcrop_pipelines.storage.schema.
-                validate_rows`) — unless ``rows`` has no rows, which deletes the partition.
-            key: ``{column: value}``, at least one column; every row must carry exactly these
-                values (e.g. ``{"capture": "2021-05-18__a1b2"}``).
-
-        Returns:
-            The number of rows inserted.
-
-        Raises:
-            ValueError: a bad name; a row that does not match ``key`` (naming the column); a
-                missing required column or a value that does not fit its column's type (naming
-                the table and column). The table is unchanged then.
-            StoreLockedError: another process kept the file locked.
-        """
-        check_identifier(table, "table")
-        if not isinstance(rows, pd.DataFrame):
-            raise ValueError(f"rows must be a pandas DataFrame (got {type(rows).__name__})")
-        key = _check_key(key)
-        if len(rows) == 0:
-            self._delete(table, key)
-            return 0
-        _check_columns(rows)
-        for column in key:
-            if column not in rows.columns:
-                raise ValueError(f"table {table!r}: rows lack the key column {column!r}")
-        if table in TABLES:
-            validate_rows(table, rows)
+    def replace(self, table: str, rows: pd.DataFrame, key: dict[str, object]) -> int:
         with self._connect(read_only=False) as con:
             _run(con, "BEGIN TRANSACTION")
             try:
@@ -193,16 +362,7 @@ class TableStore:
                 raise
         return inserted
 
-    def delete_partition(self, table: str, key: Mapping[str, object]) -> int:
-        """Delete the rows of one partition (``key`` as in :meth:`replace_partition`).
-
-        Returns:
-            The number of rows deleted (0 when the table or the file does not exist).
-        """
-        check_identifier(table, "table")
-        return self._delete(table, _check_key(key))
-
-    def _delete(self, table: str, key: dict[str, object]) -> int:
+    def delete(self, table: str, key: dict[str, object]) -> int:
         if not self.path.exists():
             return 0
         with self._connect(read_only=False) as con:
@@ -219,56 +379,15 @@ class TableStore:
                 raise
         return int(deleted)
 
-    # ----------------------------------------------------------------------------- reading
-
-    def read(self, table: str, where: Mapping[str, object] | None = None) -> pd.DataFrame:
-        """Rows of ``table`` (all, or those whose ``where`` columns equal the given values, NULL-safe).
-
-        Opens the file read-only. A registered table that does not exist yet (or no file at all)
-        reads as an empty frame with the registered columns; an unknown table as an empty frame
-        without columns. Row order is not defined.
-
-        Raises:
-            ValueError: a bad name, or a ``where`` column the table does not have.
-            StoreLockedError: a writer kept the file locked.
-        """
-        check_identifier(table, "table")
-        conditions = _check_key(where, argument="where", allow_empty=True)
-        with self._reader() as con:
-            columns = _table_columns(con, table, schema="any")
-            if columns is None:
-                return pd.DataFrame()
-            sql = f"SELECT * FROM {_q(table)}"
-            params: list[object] = []
-            if conditions:
-                clause, params = _key_clause(table, conditions, columns, argument="where")
-                sql += f" WHERE {clause}"
-            return con.execute(sql, params).df()
-
-    def query(self, sql: str, params: Sequence[object] | Mapping[str, object] | None = None) -> pd.DataFrame:
-        """Run one read-only SQL query (``?`` or ``$name`` parameters) and return its result.
-
-        Registered tables not written yet are there, empty, with their registered columns, so a
-        query over them returns an empty frame with the right columns. Writes fail (read-only).
-
-        Raises:
-            duckdb.Error: the query is invalid or names an unknown table.
-            StoreLockedError: a writer kept the file locked.
-        """
-        if not isinstance(sql, str) or not sql.strip():
-            raise ValueError(f"sql must be a non-empty string (got {sql!r})")
-        with self._reader() as con:
-            return con.execute(sql, params if params is not None else []).df()
+    # ----------------------------------------------------------------------------- listing
 
     def tables(self) -> list[str]:
-        """Names of the tables in the file, sorted ([] when there is no file yet)."""
         if not self.path.exists():
             return []
         with self._connect(read_only=True) as con:
             return sorted(_main_tables(con))
 
     def row_counts(self) -> dict[str, int]:
-        """``{table: number of rows}`` for every table in the file (for materialisation metadata)."""
         if not self.path.exists():
             return {}
         with self._connect(read_only=True) as con:
@@ -276,13 +395,6 @@ class TableStore:
                 name: int(_run(con, f"SELECT count(*) FROM {_q(name)}")[0][0])
                 for name in sorted(_main_tables(con))
             }
-
-    def columns(self, table: str) -> dict[str, str]:
-        """``{column: DuckDB type}`` of a table as stored (registered columns when not written yet;
-        ``{}`` for an unknown table)."""
-        check_identifier(table, "table")
-        with self._reader() as con:
-            return _table_columns(con, table, schema="any") or {}
 
 
 # --------------------------------------------------------------------------------- helpers
@@ -302,6 +414,38 @@ def _memory_connection() -> Iterator[duckdb.DuckDBPyConnection]:
         yield con
     finally:
         con.close()
+
+
+def _create_empty(con: duckdb.DuckDBPyConnection, tables: Mapping[str, Mapping[str, str]]) -> None:
+    """Empty temporary tables, ``{table: {column: DuckDB type}}`` (columns in order), in one call."""
+    statements = [
+        f"CREATE TEMP TABLE {_q(name)} ({', '.join(f'{_q(c)} {t}' for c, t in columns.items())})"
+        for name, columns in tables.items()
+    ]
+    if statements:
+        con.execute("; ".join(statements))
+
+
+def _in_memory(con: duckdb.DuckDBPyConnection) -> bool:
+    """Whether the connection's database is in memory (so not protected by ``read_only``)."""
+    found = _run(con, "SELECT path FROM duckdb_databases() WHERE database_name = current_database()")
+    return not found or found[0][0] is None
+
+
+def _refuse_writes(con: duckdb.DuckDBPyConnection, sql: str) -> None:
+    """Refuse ``sql`` unless every statement only reads (for queries on in-memory connections,
+    which ``read_only`` cannot protect).
+
+    Raises:
+        duckdb.InvalidInputException: naming the statement type, and saying the store is read-only.
+    """
+    for statement in con.extract_statements(sql):
+        if statement.type not in _QUERY_STATEMENTS:
+            name = str(statement.type).rsplit(".", 1)[-1]
+            raise duckdb.InvalidInputException(
+                f'Cannot execute statement of type "{name}": queries on the table store are '
+                "read-only (SELECT, EXPLAIN, PRAGMA, CALL); write with replace_partition"
+            )
 
 
 def _main_tables(con: duckdb.DuckDBPyConnection) -> list[str]:

@@ -3,7 +3,10 @@
 # No `from __future__ import annotations` here: Dagster reads the asset's parameter annotations
 # at definition time to find its context and resources.
 
+import uuid
+
 import dagster as dg
+import fsspec
 import numpy as np
 import pandas as pd
 import pytest
@@ -27,11 +30,28 @@ def test_stores_for_out_names_the_contract_files(tmp_path):
 def test_stores_for_out_with_an_object_store_root():
     resources = stores_for_out("memory://bucket/OUT")
     assert resources["arrays"].url == "memory://bucket/OUT/smallcrop.zarr"
-    with pytest.raises(ValueError, match="local file"):
-        resources["tables"].store  # noqa: B018 - tables need a local file for now
+    assert resources["tables"].path == "memory://bucket/OUT/smallcrop.tables"  # Parquet, not a DuckDB file
+    assert resources["tables"].store.backend == "parquet"
+    assert stores_for_out("relative/OUT")["tables"].store.backend == "duckdb"
+    s3 = stores_for_out("s3://bucket/out")  # nothing is opened: s3fs need not be installed
+    assert s3["tables"].path == "s3://bucket/out/smallcrop.tables"
+    assert s3["arrays"].url == "s3://bucket/out/smallcrop.zarr"
 
 
-def test_resources_work_inside_a_materialisation(tmp_path):
+@pytest.fixture(params=["local", "memory"])
+def out(request, tmp_path):
+    """An output root: a local folder, or a memory:// URL (removed afterwards)."""
+    if request.param == "local":
+        yield tmp_path
+        return
+    bucket = f"test-{uuid.uuid4().hex}"
+    yield f"memory://{bucket}/OUT"
+    fs = fsspec.filesystem("memory")
+    if fs.exists(f"/{bucket}"):
+        fs.rm(f"/{bucket}", recursive=True)
+
+
+def test_resources_work_inside_a_materialisation(out):
     @dg.asset(partitions_def=dg.StaticPartitionsDefinition(["c1"]))
     def disparity(context: dg.AssetExecutionContext, arrays: ArrayStoreResource, tables: TableStoreResource):
         key = context.partition_key
@@ -40,7 +60,7 @@ def test_resources_work_inside_a_materialisation(tmp_path):
         tables.replace_partition("seed_scan_counts", rows, {"image": key})
         return dg.MaterializeResult(metadata={"path": location})
 
-    resources = stores_for_out(tmp_path)
+    resources = stores_for_out(out)
     for _ in range(2):  # a re-run replaces, never duplicates
         result = dg.materialize([disparity], resources=resources, partition_key="c1")
         assert result.success

@@ -1,4 +1,9 @@
-"""TableStore: partition replacement in one transaction, schema evolution, read-only reads."""
+"""TableStore: partition replacement in one transaction, schema evolution, read-only reads.
+
+The behavioural tests run on both backends (``store``: a local DuckDB file, and Parquet files on
+``memory://``); those about the DuckDB file itself (locks, an older file) use ``duck``. Tests of
+the Parquet layout, its failure modes and concurrency are in ``test_parquet_tables.py``.
+"""
 
 from __future__ import annotations
 
@@ -6,8 +11,10 @@ import datetime as dt
 import subprocess
 import sys
 import threading
+import uuid
 
 import duckdb
+import fsspec
 import numpy as np
 import pandas as pd
 import pytest
@@ -43,9 +50,32 @@ def sorted_rows(frame: pd.DataFrame) -> pd.DataFrame:
     return frame.sort_values(["capture", "detection_id"]).reset_index(drop=True)
 
 
+def forget_memory(url: str) -> None:
+    """Drop a memory:// test root (the memory filesystem is process-global)."""
+    fs = fsspec.filesystem("memory")
+    top = "/" + url.removeprefix("memory://").split("/", 1)[0]
+    if fs.exists(top):
+        fs.rm(top, recursive=True)
+
+
 @pytest.fixture
-def store(tmp_path):
+def duck(tmp_path):
+    """A local DuckDB file store."""
     return TableStore(tmp_path / "out" / "smallcrop.duckdb", lock_timeout_s=0.2)
+
+
+@pytest.fixture
+def parquet():
+    """A Parquet store on memory://, removed afterwards."""
+    url = f"memory://test-{uuid.uuid4().hex}/smallcrop.tables"
+    yield TableStore(url)
+    forget_memory(url)
+
+
+@pytest.fixture(params=["duckdb", "parquet"])
+def store(request):
+    """Each backend in turn."""
+    return request.getfixturevalue("duck" if request.param == "duckdb" else "parquet")
 
 
 # ----------------------------------------------------------------------------- replace
@@ -200,7 +230,8 @@ def test_schema_evolution_adds_nullable_columns(store):
     assert store.read("fruitlet_sizes", {"capture": "c2"})["method"].isna().all()
 
 
-def test_registered_columns_missing_from_an_older_table_are_added(store):
+def test_registered_columns_missing_from_an_older_table_are_added(duck):
+    store = duck
     store.path.parent.mkdir(parents=True)
     with duckdb.connect(str(store.path)) as con:  # a table written by an older version
         con.execute("CREATE TABLE seed_scan_counts (image TEXT)")
@@ -259,10 +290,17 @@ def test_read_where_and_query_params(store):
 
 
 def test_reads_are_read_only(store):
+    for sql in ("DELETE FROM fruitlet_sizes", "CREATE TABLE misc AS SELECT 1 AS k"):
+        with pytest.raises(duckdb.Error, match="read-only"):  # no file yet: an in-memory connection
+            store.query(sql)
+    assert not store.path.exists()
     store.replace_partition("fruitlet_sizes", sizes("c1", 1), {"capture": "c1"})
-    with pytest.raises(duckdb.Error, match="read-only"):
-        store.query("DELETE FROM fruitlet_sizes")
+    for sql in ("DELETE FROM fruitlet_sizes", "INSERT INTO fruitlet_sizes (capture) VALUES ('x')"):
+        with pytest.raises(duckdb.Error, match="read-only"):
+            store.query(sql)
     assert len(store.read("fruitlet_sizes")) == 1
+    assert store.tables() == ["fruitlet_sizes"]
+    assert store.query("EXPLAIN SELECT * FROM fruitlet_sizes").shape[0] >= 1
 
 
 HOLDER = (
@@ -291,7 +329,8 @@ def release(proc: subprocess.Popen) -> None:
     proc.wait(timeout=10)
 
 
-def test_read_opens_read_only_beside_another_reader_and_writer_waits(store):
+def test_read_opens_read_only_beside_another_reader_and_writer_waits(duck):
+    store = duck
     store.replace_partition("fruitlet_sizes", sizes("c1", 2), {"capture": "c1"})
     reader = hold(store.path, "ro")
     try:
@@ -303,7 +342,8 @@ def test_read_opens_read_only_beside_another_reader_and_writer_waits(store):
     assert len(store.read("fruitlet_sizes")) == 2  # the refused write changed nothing
 
 
-def test_locked_file_is_retried_until_released(store):
+def test_locked_file_is_retried_until_released(duck):
+    store = duck
     store.replace_partition("fruitlet_sizes", sizes("c1", 2), {"capture": "c1"})
     writer = hold(store.path, "rw")
     try:
@@ -323,14 +363,40 @@ def test_locked_file_is_retried_until_released(store):
 # ----------------------------------------------------------------------------- arguments
 
 
-@pytest.mark.parametrize("path", ["s3://bucket/smallcrop.duckdb", "memory://x/smallcrop.duckdb", ":memory:"])
-def test_non_local_path_is_refused(path):
-    with pytest.raises(ValueError, match="local file"):
-        TableStore(path)
+@pytest.mark.parametrize(
+    ("path", "backend"),
+    [
+        ("s3://bucket/OUT/smallcrop.tables", "parquet"),  # nothing is opened: s3fs need not be installed
+        ("gs://bucket/OUT/smallcrop.tables", "parquet"),
+        ("memory://x/smallcrop.tables", "parquet"),
+        ("OUT/smallcrop.duckdb", "duckdb"),
+    ],
+)
+def test_the_address_chooses_the_backend(path, backend):
+    store = TableStore(path)
+    assert store.backend == backend and store.is_local == (backend == "duckdb")
+    if backend == "parquet":
+        assert store.url == path and repr(store) == f"TableStore({path!r})"
+
+
+@pytest.mark.parametrize(
+    ("path", "kwargs", "match"),
+    [
+        (":memory:", {}, "memory://name"),
+        ("", {}, "local DuckDB file path or a URL"),
+        ("t.duckdb", {"storage_options": {"anon": True}}, "storage_options are for URLs"),
+        ("t.duckdb", {"lock_timeout_s": -1}, "lock_timeout_s must be >= 0"),
+    ],
+)
+def test_bad_store_arguments(path, kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        TableStore(path, **kwargs)
 
 
 def test_file_url_is_local(tmp_path):
-    assert TableStore(f"file://{tmp_path}/t.duckdb").path == tmp_path / "t.duckdb"
+    store = TableStore(f"file://{tmp_path}/t.duckdb")
+    assert store.path == tmp_path / "t.duckdb" and store.url == str(tmp_path / "t.duckdb")
+    assert store.backend == "duckdb"
 
 
 @pytest.mark.parametrize(
