@@ -23,7 +23,6 @@ NOT_YET = {
     ("run", "sorghum"): "sorghum seed counting; `smallcrop run stereo` runs the stereo stage",
     ("run", "seed-scans"): "seed-scan counting (sorghum counting issue)",
     ("run", "nbv"): "next-best-view planning (ch. 6 issue)",
-    ("run", "calipers"): "the growth model and caliper import (issue 3)",
     ("report",): "the season report (issue 3)",
 }
 
@@ -201,6 +200,40 @@ def cmd_run_stereo(args: argparse.Namespace) -> int:
     return _print_summary(summary, Path(args.out))
 
 
+def cmd_run_calipers(args: argparse.Namespace) -> int:
+    from smallcrop_pipelines.runner import failure_reason, run_calipers
+
+    result = run_calipers(args.csv, args.out, env=os.environ.get("SMALLCROP_ENV", "local"))
+    if not result.success:
+        raise CommandError(f"run calipers: {failure_reason(result)}")
+    _print_growth(Path(args.out), "caliper")
+    print(
+        f"caliper growth written to {Path(args.out) / 'smallcrop.duckdb'} (fruitlet_growth, growth_summary)"
+    )
+    return 0
+
+
+def _print_growth(out: Path, source: str) -> None:
+    """One line per pair of days of ``growth_summary`` for ``source``."""
+    from smallcrop_pipelines.storage.tables import TableStore
+
+    summary = TableStore(out / "smallcrop.duckdb").read("growth_summary", where={"source": source})
+    for row in summary.sort_values(["start_day", "end_day"]).itertuples(index=False):
+        mfg = "—" if pd_isna(row.mfg_mm) else f"{row.mfg_mm:.2f} mm"
+        pct = "—" if pd_isna(row.abscise_percent) else f"{row.abscise_percent:.1f} %"
+        print(
+            f"{source} {row.start_day:%Y-%m-%d} → {row.end_day:%Y-%m-%d}: {row.n_fruitlets} fruit measured "
+            f"on both days, {row.n_missing} missing, {row.n_outliers} outliers; MFG {mfg}, "
+            f"predicted to abscise {pct}"
+        )
+
+
+def pd_isna(value) -> bool:
+    import pandas as pd
+
+    return value is None or bool(pd.isna(value))
+
+
 def cmd_simulate_scene(args: argparse.Namespace) -> int:
     import numpy as np
 
@@ -222,7 +255,8 @@ def cmd_simulate_captures(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from smallcrop_pipelines.runner import run_captures
+    from smallcrop_pipelines.runner import failure_reason, run_calipers, run_captures
+    from smallcrop_pipelines.sim.calipers import simulate_caliper_season
     from smallcrop_pipelines.sim.generate import simulate_captures
 
     out = Path(args.out).resolve()
@@ -233,10 +267,22 @@ def cmd_demo(args: argparse.Namespace) -> int:
     print(f"[demo] running the stereo pipeline through Dagster (instance: {out / '.dagster'})")
     summary = run_captures(captures, out, env="sim", extra_assets=[])
     status = _print_summary(summary, out)
+    calipers = out / "sim" / "calipers.csv"
+    simulate_caliper_season(calipers, seed=args.seed)
+    print(f"[demo] running the growth model on a simulated caliper season ({calipers})")
+    result = run_calipers(calipers, out, env="sim")
+    if not result.success:
+        print(f"smallcrop: demo: growth model failed: {failure_reason(result)}", file=sys.stderr)
+        status = status or 1
+    else:
+        _print_growth(out, "caliper")
     print(f"[demo] finished in {time.perf_counter() - start:.0f} s")
-    print("[demo] pipelines run: stereo (rectified frames, disparities, stereo_frames, frame poses).")
+    print("[demo] pipelines run: stereo (rectified frames, disparities, stereo_frames, frame poses);")
     print(
-        "[demo] not yet in the demo: fruitlet sizing, sorghum counting, next-best-view (their issues are open)."
+        "[demo]   growth model on caliper readings (caliper_measurements, fruitlet_growth, growth_summary)."
+    )
+    print(
+        "[demo] not yet in the demo: fruitlet sizing from images, sorghum counting, next-best-view (open issues)."
     )
     print(f"[demo] tables: {out / 'smallcrop.duckdb'}   arrays: {out / 'smallcrop.zarr'}")
     print(f"[demo] open the runs, logs and asset graph in the Dagster UI:  smallcrop ui --out {out}")
@@ -279,6 +325,7 @@ def main(argv: list[str] | None = None) -> int:
             ("disparity",): cmd_disparity,
             ("calibrate",): cmd_calibrate,
             ("run", "stereo"): cmd_run_stereo,
+            ("run", "calipers"): cmd_run_calipers,
             ("simulate", "scene"): cmd_simulate_scene,
             ("simulate", "captures"): cmd_simulate_captures,
             ("ui",): cmd_ui,

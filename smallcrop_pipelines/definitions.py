@@ -20,6 +20,7 @@ import dagster as dg
 import yaml
 
 from smallcrop_pipelines.assets.captures import CAPTURES, build_capture_sensor
+from smallcrop_pipelines.assets.growth import GROWTH_ASSETS
 from smallcrop_pipelines.assets.stereo import (
     STEREO_ASSETS,
     disparities,
@@ -41,6 +42,12 @@ stereo_job = dg.define_asset_job(
     selection=dg.AssetSelection.assets(rectified_frames, disparities, stereo_frames, frame_poses),
     partitions_def=CAPTURES,
     description="Per capture: rectified pair, disparity, the stereo_frames row and the frame pose.",
+)
+
+growth_job = dg.define_asset_job(
+    name="growth",
+    selection=dg.AssetSelection.assets(*GROWTH_ASSETS),
+    description="Caliper import (optional) and the growth model for every source: fruitlet_growth, growth_summary.",
 )
 
 
@@ -90,8 +97,8 @@ def build_definitions(
     out = out or os.environ.get("SMALLCROP_OUT", "out")
     env = env or os.environ.get("SMALLCROP_ENV", "local")
     return dg.Definitions(
-        assets=STEREO_ASSETS,
-        jobs=[stereo_job],
+        assets=[*STEREO_ASSETS, *GROWTH_ASSETS],
+        jobs=[stereo_job, growth_job],
         sensors=[build_capture_sensor(stereo_job)],
         resources=build_resources(captures, out, env),
     )

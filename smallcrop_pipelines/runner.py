@@ -29,7 +29,9 @@ INSTANCE_YAML = {
     "concurrency": {"pools": {"default_limit": 1}},
     "run_monitoring": {"enabled": True, "free_slots_after_run_end_seconds": 30},
 }
-QUIET_RUN_CONFIG = {"loggers": {"console": {"config": {"log_level": "WARNING"}}}}
+# The command prints its own one-line progress and failure reasons; the full Dagster log of every
+# run (errors and stack traces included) stays in the instance and shows in `smallcrop ui`.
+QUIET_RUN_CONFIG = {"loggers": {"console": {"config": {"log_level": "CRITICAL"}}}}
 
 
 def instance_home(out: str | Path) -> Path:
@@ -134,7 +136,13 @@ def failure_reason(result: dg.ExecuteInProcessResult) -> str:
             while error is not None and error.cause is not None:
                 error = error.cause
             if error is not None:
-                return f"{event.step_key}: {error.message.strip().splitlines()[-1]}"
+                message = error.message.strip()
+                prefix = f"{error.cls_name}: "
+                if error.cls_name and message.startswith(prefix):
+                    message = message[len(prefix) :]
+                elif error.cls_name and f".{prefix}" in message.splitlines()[0]:
+                    message = message.split(f".{prefix}", 1)[1]
+                return f"{event.step_key}: {message.splitlines()[-1] if message else error.cls_name}"
     return "run failed (see the Dagster UI for the log)"
 
 
@@ -201,3 +209,24 @@ def run_captures(
             summary.failed.append((run.ref.relpath, reason))
             progress(f"    FAILED {run.ref.relpath}: {reason}")
     return summary
+
+
+def run_calipers(csv: str | Path, out: str | Path, *, env: str = "local") -> dg.ExecuteInProcessResult:
+    """Import a caliper CSV and recompute the growth tables through Dagster (the ``growth`` job)."""
+    from smallcrop_pipelines.definitions import build_definitions, growth_job
+
+    out = Path(out).resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    instance = open_instance(out)
+    release_stale_claims(instance)
+    settings = read_settings(out)
+    defs = build_definitions(settings.get("captures", str(out / "captures")), out, env)
+    return defs.resolve_job_def(growth_job.name).execute_in_process(
+        instance=instance,
+        raise_on_error=False,
+        run_config={
+            **QUIET_RUN_CONFIG,
+            "ops": {"caliper_measurements": {"config": {"csv": str(Path(csv).resolve())}}},
+        },
+        tags={"smallcrop/calipers": str(csv), PID_TAG: str(os.getpid()), HOST_TAG: socket.gethostname()},
+    )

@@ -52,7 +52,6 @@ def test_disparity_command_bad_rig_is_one_line(tmp_path, capsys):
     [
         ["report", "--out", "x"],
         ["run", "fruitlets", "--captures", "c", "--out", "o"],
-        ["run", "calipers", "--csv", "f.csv", "--out", "o"],
         ["simulate", "fruitlets", "--out", "r", "--truth", "t"],
     ],
 )

@@ -10,6 +10,7 @@ from contextlib import contextmanager
 import cv2
 import dagster as dg
 import numpy as np
+import pandas as pd
 
 PREVIEW_WIDTH_PX = 360
 
@@ -52,3 +53,19 @@ def timed(timings: dict[str, float], name: str) -> Iterator[None]:
         yield
     finally:
         timings[name] = round(time.perf_counter() - start, 4)
+
+
+def markdown_table(frame, *, digits: int = 3) -> dg.MetadataValue:
+    """A small DataFrame as a Markdown table (floats rounded to ``digits``; NULL shown empty)."""
+    header = "| " + " | ".join(map(str, frame.columns)) + " |"
+    rule = "|" + "---|" * len(frame.columns)
+
+    def cell(value) -> str:
+        if value is None or value is pd.NA or (isinstance(value, float) and value != value):
+            return ""
+        if isinstance(value, float):
+            return f"{value:.{digits}f}"
+        return str(value)
+
+    rows = ["| " + " | ".join(cell(v) for v in row) + " |" for row in frame.itertuples(index=False)]
+    return dg.MetadataValue.md("\n".join([header, rule, *rows]))

@@ -128,6 +128,14 @@ TABLES: dict[str, dict[str, str]] = {
         "median_depth_m": "DOUBLE",
         "disparity_s": "DOUBLE",
     },
+    "caliper_measurements": {
+        "source": "TEXT",
+        "track_id": "TEXT",
+        "tag_id": "INTEGER",
+        "fruit": "TEXT",
+        "day": "DATE",
+        "diameter_mm": "DOUBLE",
+    },
 }
 
 CONTRACT_TABLES: tuple[str, ...] = (

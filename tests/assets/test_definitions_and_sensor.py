@@ -10,13 +10,19 @@ from smallcrop_pipelines.resources.cameras import ReplayStereoCamera
 from smallcrop_pipelines.runner import open_instance
 from tests.conftest import write_plane_capture
 
-EXPECTED_GRAPH = {
+PER_CAPTURE = {
     "rectified_frames": set(),
     "disparities": {"rectified_frames"},
     "stereo_frames": {"disparities"},
     "point_clouds": {"disparities"},
     "frame_poses": set(),
 }
+SEASON = {
+    "caliper_measurements": set(),
+    "fruitlet_growth": {"caliper_measurements"},
+    "growth_summary": {"fruitlet_growth"},
+}
+EXPECTED_GRAPH = {**PER_CAPTURE, **SEASON}
 
 
 def test_module_definitions_load_and_validate():
@@ -32,10 +38,13 @@ def test_asset_graph_snapshot(tmp_path):
     for key, parents in EXPECTED_GRAPH.items():
         node = graph.get(dg.AssetKey(key))
         assert {p.to_user_string() for p in node.parent_keys} == parents, key
-        assert node.partitions_def == CAPTURES
+        assert node.partitions_def == (CAPTURES if key in PER_CAPTURE else None)
         assert node.code_version is not None
-    assert graph.get(dg.AssetKey("stereo_frames")).pools == {"duckdb_writer"}
+    writers = {"stereo_frames", *SEASON}  # every asset that writes DuckDB tables
+    for key in EXPECTED_GRAPH:
+        assert graph.get(dg.AssetKey(key)).pools == ({"duckdb_writer"} if key in writers else set()), key
     assert d.resolve_job_def("stereo") is not None
+    assert d.resolve_job_def("growth") is not None
     assert d.resolve_sensor_def("capture_sensor") is not None
     assert set(d.resources) >= {"camera", "disparity", "arrays", "tables"}
 
