@@ -17,7 +17,6 @@ from smallcrop_pipelines.errors import InputError
 
 NOT_YET = {
     # command -> the issue that will implement it (said plainly instead of faking a result)
-    ("simulate", "fruitlets"): "the fruitlet season simulator (issue 3)",
     ("simulate", "sorghum"): "the sorghum panicle simulator (sorghum counting issue)",
     ("run", "fruitlets"): "fruitlet sizing (issue 3); `smallcrop run stereo` runs the stereo stage",
     ("run", "sorghum"): "sorghum seed counting; `smallcrop run stereo` runs the stereo stage",
@@ -246,6 +245,34 @@ def cmd_simulate_scene(args: argparse.Namespace) -> int:
     return 0
 
 
+DEFAULT_SEASON_DAYS = "2024-05-06,2024-05-09,2024-05-13"
+
+
+def cmd_simulate_fruitlets(args: argparse.Namespace) -> int:
+    import datetime as dt
+
+    from smallcrop_pipelines.sim.season import simulate_fruitlet_season
+
+    try:
+        days = [
+            dt.date.fromisoformat(d.strip())
+            for d in (args.days or DEFAULT_SEASON_DAYS).split(",")
+            if d.strip()
+        ]
+    except ValueError:
+        raise CommandError(
+            f"simulate fruitlets: --days must be YYYY-MM-DD,YYYY-MM-DD,... (got {args.days!r})"
+        ) from None
+    clusters = 4 if args.clusters is None else args.clusters
+    start = time.perf_counter()
+    written = simulate_fruitlet_season(args.out, args.truth, n_clusters=clusters, days=days, seed=args.seed)
+    print(
+        f"wrote {len(written)} capture(s) of {clusters} cluster(s) over {len(days)} day(s) under {args.out} "
+        f"(truth in {Path(args.truth) / 'fruitlets.csv'}) in {time.perf_counter() - start:.0f} s"
+    )
+    return 0
+
+
 def cmd_simulate_captures(args: argparse.Namespace) -> int:
     from smallcrop_pipelines.sim.generate import simulate_captures
 
@@ -327,6 +354,7 @@ def main(argv: list[str] | None = None) -> int:
             ("run", "stereo"): cmd_run_stereo,
             ("run", "calipers"): cmd_run_calipers,
             ("simulate", "scene"): cmd_simulate_scene,
+            ("simulate", "fruitlets"): cmd_simulate_fruitlets,
             ("simulate", "captures"): cmd_simulate_captures,
             ("ui",): cmd_ui,
         }[key]

@@ -52,7 +52,7 @@ def test_disparity_command_bad_rig_is_one_line(tmp_path, capsys):
     [
         ["report", "--out", "x"],
         ["run", "fruitlets", "--captures", "c", "--out", "o"],
-        ["simulate", "fruitlets", "--out", "r", "--truth", "t"],
+        ["simulate", "sorghum", "--out", "r", "--truth", "t"],
     ],
 )
 def test_unfinished_commands_say_so(argv, capsys):
@@ -136,3 +136,18 @@ def test_demo_runs_end_to_end(tmp_path, capsys):
     shutil.rmtree(out / "sim")
     assert main(["demo", "--out", str(out), "--captures", "2"]) == 0
     assert "2 capture(s) unchanged" in capsys.readouterr().out
+
+
+def test_simulate_fruitlets_writes_the_contract_layout(tmp_path, capsys):
+    root, truth = tmp_path / "root", tmp_path / "truth"
+    argv = ["simulate", "fruitlets", "--out", str(root), "--truth", str(truth), "--clusters", "1"]
+    assert main([*argv, "--days", "2024-05-01,2024-05-04", "--seed", "5"]) == 0
+    assert "wrote 2 capture(s)" in capsys.readouterr().out
+    from smallcrop_pipelines.capture.layout import discover_captures
+
+    refs, problems = discover_captures(root)
+    assert problems == [] and [r.day.isoformat() for r in refs] == ["2024-05-01", "2024-05-04"]
+    header = (truth / "fruitlets.csv").read_text().splitlines()[0]
+    assert header == "day,capture,fruit_id,tag_id,in_cluster,u_px,v_px,diameter_mm,visible_fraction"
+    assert main([*argv, "--days", "May 1"]) == 2
+    assert "--days must be YYYY-MM-DD" in capsys.readouterr().err

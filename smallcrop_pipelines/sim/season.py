@@ -1,0 +1,447 @@
+"""Simulated fruitlet seasons: persistent clusters that grow, move and drop fruit over days.
+
+:func:`simulate_fruitlet_season` builds on :func:`~smallcrop_pipelines.sim.generate.random_plant_scene`:
+one persistent plant per cluster (a target cluster of 2–6 fruitlets from one spur, always a
+neighbouring non-target cluster, leaves, a branch, a tag36h11 AprilTag with an id distinct per
+cluster, flash lighting, fruit colours close to the leaves'), then per fruit a stable id, a
+day-1 equatorial diameter of ~4.5–6.5 mm and a growth rate (normal 0.3–0.55 mm/day; 20–35 % of
+each cluster's fruit are slow growers at 0–0.1 mm/day, and some slow growers abscise: absent
+from their abscission day on).
+
+Per day each fruitlet mesh is the scene's ellipsoid scaled about its stalk end (so a grown
+fruit never leaves the space the scene reserved for it; the equatorial diameter scales with
+it and is the truth), the whole plant and tag move by a few mm, each fruit by a little more,
+two extra leaves near the spur are allowed to hide fruit, and a hand-held camera pose is
+drawn at 0.2–0.35 m looking at the cluster with the tag fully in view. Writes
+``ROOT/rig.yaml``, ``ROOT/fruitlets/<day>/<capture>/{left.png,right.png,meta.yaml}`` (capture
+names ``c000``… are shuffled per day and carry no cluster identity; no ``pose.txt``: the
+camera is hand-held) and the truth ``TRUTH/fruitlets.csv`` (CONTRACTS.md §5) plus
+``TRUTH/fruitlet_growth.csv`` (per fruit: day-1 diameter, rate, abscission day).
+
+``visible_fraction`` = visible pixels of the fruit in the left instance mask / pixels of the
+same fruit mesh ray cast alone with the same pixel-centre rays (only over its projected
+bounding box), so it is exactly 1 for an unoccluded fruit fully inside the image.
+"""
+
+from __future__ import annotations
+
+import csv
+import datetime as dt
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from smallcrop_pipelines.capture.frames import write_image
+from smallcrop_pipelines.capture.rig import save_rig
+from smallcrop_pipelines.sim.apriltag import N_IDS
+from smallcrop_pipelines.sim.generate import (
+    _Builder,
+    _cone_direction,
+    _leaf,
+    _tag_visible,
+    default_camera,
+    random_plant_scene,
+)
+from smallcrop_pipelines.sim.geometry import look_at, pose, rotation_matrix
+from smallcrop_pipelines.sim.render import RenderedView, Renderer, project_points
+from smallcrop_pipelines.sim.scene import Mesh, Scene, SceneObject, TagSpec
+
+#: Columns of ``TRUTH/fruitlets.csv`` (CONTRACTS.md §5).
+FRUITLET_TRUTH_COLUMNS = (
+    "day",
+    "capture",
+    "fruit_id",
+    "tag_id",
+    "in_cluster",
+    "u_px",
+    "v_px",
+    "diameter_mm",
+    "visible_fraction",
+)
+#: Columns of ``TRUTH/fruitlet_growth.csv``: one row per simulated fruit.
+GROWTH_TRUTH_COLUMNS = (
+    "fruit_id",
+    "tag_id",
+    "in_cluster",
+    "diameter_day1_mm",
+    "rate_mm_per_day",
+    "slow",
+    "abscission_day",
+)
+DAY1_DIAMETER_MM = (4.5, 6.5)
+NORMAL_RATE_MM_PER_DAY = (0.3, 0.55)
+SLOW_RATE_MM_PER_DAY = (0.0, 0.1)
+SLOW_FRACTION = (0.2, 0.35)
+#: Probability that a slow grower abscises (on a random later day) when there is a later day.
+P_ABSCISE = 0.6
+PLANT_MOVE_STD_M = 0.0015
+FRUIT_MOVE_STD_M = 0.0005
+DISTANCE_M = (0.2, 0.35)
+_UP = np.array([0.0, 0.0, 1.0])
+
+
+@dataclass(frozen=True)
+class FruitGrowth:
+    """Truth of one simulated fruit over the season."""
+
+    fruit_id: int
+    object_id: int  # index of the fruitlet object in its cluster's scene
+    in_cluster: bool
+    diameter_day1_mm: float
+    rate_mm_per_day: float
+    slow: bool
+    abscission_day: dt.date | None
+
+    def diameter_mm(self, day: dt.date, day1: dt.date) -> float:
+        return self.diameter_day1_mm + self.rate_mm_per_day * (day - day1).days
+
+    def present(self, day: dt.date) -> bool:
+        return self.abscission_day is None or day < self.abscission_day
+
+
+def _as_days(days: Sequence[str | dt.date]) -> list[dt.date]:
+    out = sorted({d if isinstance(d, dt.date) else dt.date.fromisoformat(str(d)) for d in days})
+    if not out:
+        raise ValueError("days must not be empty")
+    return out
+
+
+def _growth(scene: Scene, rng: np.random.Generator, days: list[dt.date], first_id: int) -> list[FruitGrowth]:
+    """Growth models of the scene's fruitlets (cluster 0 = target, 1 = neighbour)."""
+    out: list[FruitGrowth] = []
+    fid = first_id
+    for cluster in (0, 1):
+        fruit = [o for o in scene.fruitlets if o.cluster == cluster]
+        n_slow = int(round(rng.uniform(*SLOW_FRACTION) * len(fruit)))
+        slow = set(rng.choice(len(fruit), size=n_slow, replace=False).tolist()) if n_slow else set()
+        for k, obj in enumerate(fruit):
+            is_slow = k in slow
+            rate = rng.uniform(*(SLOW_RATE_MM_PER_DAY if is_slow else NORMAL_RATE_MM_PER_DAY))
+            d1 = rng.uniform(*DAY1_DIAMETER_MM)
+            absc = None
+            if is_slow and len(days) > 1 and rng.random() < P_ABSCISE:
+                absc = days[int(rng.integers(1, len(days)))]
+            out.append(FruitGrowth(fid, obj.id, cluster == 0, float(d1), float(rate), is_slow, absc))
+            fid += 1
+    return out
+
+
+def _extra_leaves(scene: Scene, rng: np.random.Generator, n: int) -> tuple[SceneObject, ...]:
+    """Up to ``n`` leaves near the target cluster that may hide fruit (not the tag)."""
+    fruit = [o for o in scene.fruitlets if o.cluster == 0]
+    spur = np.mean([o.centre_m for o in fruit], axis=0) + _UP * 0.01
+    tag = scene.tags[0]
+    b = _Builder()
+    b.objects = list(scene.objects)
+    eye = scene.camera_start[:3, 3]
+    for _ in range(10 * n):
+        if len(b.objects) - len(scene.objects) >= n:
+            break
+        _leaf(b, rng, spur, eye, [(tag.T_world_tag[:3, 3], tag.total_size_m * 0.75)])
+    return tuple(b.objects[len(scene.objects) :])
+
+
+def _day_scene(
+    base: Scene,
+    growth: list[FruitGrowth],
+    day: dt.date,
+    day1: dt.date,
+    rng: np.random.Generator,
+) -> tuple[Scene, dict[int, FruitGrowth]]:
+    """The cluster's scene on ``day``: grown, moved, abscised fruit (and their pedicels) removed."""
+    by_obj = {g.object_id: g for g in growth}
+    plant_move = rng.normal(0.0, PLANT_MOVE_STD_M, 3)
+    objects: list[SceneObject] = []
+    present: dict[int, FruitGrowth] = {}
+    drop_stem_of: set[int] = set()
+    for k, obj in enumerate(base.objects):
+        if obj.kind == "fruitlet":
+            g = by_obj[obj.id]
+            if not g.present(day):
+                drop_stem_of.add(k + 1)  # generate._cluster adds each pedicel right after its fruit
+                continue
+            v = obj.mesh.vertices_m
+            attach = obj.centre_m + 0.9 * (v[0] - obj.centre_m)  # vertex 0: the stalk-end pole
+            s = g.diameter_mm(day, day1) / obj.diameter_mm
+            move = plant_move + rng.normal(0.0, FRUIT_MOVE_STD_M, 3)
+            centre = attach + s * (obj.centre_m - attach) + move
+            mesh = Mesh(attach + s * (v - attach) + move, obj.mesh.triangles, obj.mesh.colors)
+            objects.append(
+                SceneObject(
+                    obj.mesh_path,
+                    obj.kind,
+                    obj.id,
+                    mesh,
+                    cluster=obj.cluster,
+                    target=obj.target,
+                    diameter_mm=g.diameter_mm(day, day1),
+                    centre_m=centre,
+                )
+            )
+            present[obj.id] = g
+        elif k in drop_stem_of and obj.kind == "stem":
+            continue
+        elif obj.kind == "other":  # the background board stays
+            objects.append(obj)
+        else:
+            objects.append(
+                SceneObject(
+                    obj.mesh_path,
+                    obj.kind,
+                    obj.id,
+                    obj.mesh.translated(plant_move),
+                    cluster=obj.cluster,
+                    target=obj.target,
+                    centre_m=obj.centre_m + plant_move,
+                )
+            )
+    tag = base.tags[0]
+    T_tag = tag.T_world_tag.copy()
+    T_tag[:3, 3] += plant_move
+    tags = (TagSpec(tag.tag_id, tag.size_m, T_tag, tag.family),)
+    return Scene(base.camera, base.camera_start, tuple(objects), tags, base.T_world_base), present
+
+
+def _hand_held_pose(
+    scene: Scene, base_view: np.ndarray, rng: np.random.Generator, max_tries: int = 60
+) -> np.ndarray:
+    """A hand-held ``T_world_camera`` at 0.2–0.35 m looking at the cluster with the tag in view."""
+    cam = scene.camera
+    rig = cam.rig
+    fruit = [o for o in scene.fruitlets if o.target]
+    centres = np.array([o.centre_m for o in fruit]).reshape(-1, 3)
+    cluster_centre = centres.mean(axis=0)
+    tag = scene.tags[0]
+    tag_centre = tag.T_world_tag[:3, 3]
+    tag_half = tag.total_size_m / 2
+    for _ in range(max_tries):
+        view = _cone_direction(base_view, np.deg2rad(20), rng)
+        aim = 0.5 * (cluster_centre + tag_centre) + rng.normal(0, 0.005, 3)
+        axes = look_at(aim - view, aim, _UP)[:3, :3]
+        dx, dy, _ = np.abs(axes.T @ (tag_centre - aim)) + tag_half * 1.45 + 0.004
+        needed = max((dx + cam.baseline_m / 2) / (cam.width / 2 / cam.fx), dy / (cam.height / 2 / cam.fy))
+        distance = float(np.clip(max(rng.uniform(*DISTANCE_M), needed), *DISTANCE_M))
+        T = look_at(aim - view * distance, aim, _UP) @ pose(
+            rotation_matrix([0, 0, 1], np.deg2rad(rng.uniform(-15, 15))), np.zeros(3)
+        )
+        T[:3, 3] -= T[:3, 0] * cam.baseline_m / 2
+        uv, z = project_points(cluster_centre[None], T, rig)
+        if not (np.all(z > 0) and 0 <= uv[0, 0] < rig.width and 0 <= uv[0, 1] < rig.height):
+            continue
+        if _tag_visible(scene, T):
+            return T
+    raise RuntimeError(f"no hand-held pose with the tag in view in {max_tries} tries")
+
+
+def _silhouette_px(renderer_rig, mesh: Mesh, T: np.ndarray) -> int:
+    """Pixels of the left image whose centre ray hits ``mesh`` cast alone (bounding box only)."""
+    import cv2
+    import open3d as o3d
+
+    rig = renderer_rig
+    uv, z = project_points(mesh.vertices_m, T, rig)
+    if not np.all(z > 0):
+        raise ValueError("a fruitlet crosses the camera plane")
+    u0 = int(max(0, np.floor(uv[:, 0].min()) - 1))
+    u1 = int(min(rig.width - 1, np.ceil(uv[:, 0].max()) + 1))
+    v0 = int(max(0, np.floor(uv[:, 1].min()) - 1))
+    v1 = int(min(rig.height - 1, np.ceil(uv[:, 1].max()) + 1))
+    if u1 < u0 or v1 < v0:
+        return 0
+    uu, vv = np.meshgrid(
+        (np.arange(u0, u1 + 1, dtype=np.float64) - rig.cx) / rig.fx,
+        (np.arange(v0, v1 + 1, dtype=np.float64) - rig.cy) / rig.fy,
+    )
+    d = np.stack([uu, vv, np.ones_like(uu)], axis=-1).reshape(-1, 1, 3).astype(np.float32)
+    dirs = cv2.transform(d, T[:3, :3]).reshape(-1, 3)  # as Renderer.cast does
+    rays = np.empty((len(dirs), 6), dtype=np.float32)
+    rays[:, :3] = T[:3, 3].astype(np.float32)
+    rays[:, 3:] = dirs
+    rc = o3d.t.geometry.RaycastingScene()
+    rc.add_triangles(
+        o3d.core.Tensor(np.ascontiguousarray(mesh.vertices_m, dtype=np.float32)),
+        o3d.core.Tensor(np.ascontiguousarray(mesh.triangles, dtype=np.uint32)),
+    )
+    t = rc.cast_rays(o3d.core.Tensor.from_numpy(rays))["t_hit"].numpy()
+    return int(np.count_nonzero(np.isfinite(t)))
+
+
+def _rows(
+    scene: Scene, view: RenderedView, present: dict[int, FruitGrowth], day: str, capture: str
+) -> list[list[object]]:
+    id_to_label = {v: k for k, v in view.label_to_id.items()}
+    tag_id = scene.tags[0].tag_id
+    fruit = scene.fruitlets
+    uv, _ = project_points(
+        np.array([o.centre_m for o in fruit]).reshape(-1, 3), view.T_world_camera, view.rig
+    )
+    rows = []
+    for k, obj in enumerate(fruit):
+        g = present[obj.id]
+        visible = int(np.count_nonzero(view.instance_mask == id_to_label[obj.id]))
+        alone = _silhouette_px(view.rig, obj.mesh, view.T_world_camera)
+        frac = min(1.0, visible / alone) if alone else 0.0
+        rows.append(
+            [
+                day,
+                capture,
+                g.fruit_id,
+                tag_id,
+                str(g.in_cluster).lower(),
+                f"{uv[k, 0]:.3f}",
+                f"{uv[k, 1]:.3f}",
+                f"{obj.diameter_mm:.4f}",
+                f"{frac:.4f}",
+            ]
+        )
+    return rows
+
+
+def _plants(
+    n_clusters: int, days: Sequence[str | dt.date], seed: int, camera
+) -> tuple[list[dt.date], list[tuple[Scene, list[FruitGrowth], np.ndarray]], np.ndarray]:
+    """The season's days, per cluster (base scene, growth models, base view direction), tag ids."""
+    if not 1 <= n_clusters <= N_IDS:
+        raise ValueError(f"n_clusters must be in 1..{N_IDS} (got {n_clusters})")
+    day_list = _as_days(days)
+    day1 = day_list[0]
+    span = (day_list[-1] - day1).days
+    # the scene reserves room for the largest fruit of the season; fruit are scaled down from it
+    d_max = DAY1_DIAMETER_MM[1] + NORMAL_RATE_MM_PER_DAY[1] * span
+    tag_ids = np.random.default_rng([seed, 5]).choice(N_IDS, size=n_clusters, replace=False)
+
+    plants = []  # (base scene, growth, base view direction)
+    next_id = 0
+    for c in range(n_clusters):
+        rng = np.random.default_rng([seed, c])
+        base = random_plant_scene(
+            rng,
+            camera=camera,
+            distance_m=DISTANCE_M,
+            n_fruitlets=(2, 6),
+            diameter_mm=(d_max, 1.45 * d_max),
+            tag_id=int(tag_ids[c]),
+            p_distractor=1.0,
+        )
+        extra = _extra_leaves(base, np.random.default_rng([seed, c, 6]), 2)
+        base = Scene(base.camera, base.camera_start, base.objects + extra, base.tags, base.T_world_base)
+        growth = _growth(base, np.random.default_rng([seed, c, 1]), day_list, next_id)
+        next_id += len(growth)
+        plants.append((base, growth, base.camera_start[:3, 2].copy()))
+
+    return day_list, plants, tag_ids
+
+
+@dataclass(frozen=True, eq=False)
+class SeasonCapture:
+    """One simulated capture (truth and render, before anything is written)."""
+
+    day: str
+    capture: str
+    scene: Scene
+    view: RenderedView
+    fruit_object_ids: dict[int, int]  # fruit_id -> object id in ``scene``
+    rows: list[list[object]]  # its rows of ``fruitlets.csv``
+
+
+def _captures(plants, day_list: list[dt.date], seed: int):
+    day1 = day_list[0]
+    n_clusters = len(plants)
+    for di, day in enumerate(day_list):
+        order = np.random.default_rng([seed, 4, di]).permutation(n_clusters)  # capture k -> cluster
+        day_text = day.isoformat()
+        for k, c in enumerate(order.tolist()):
+            base, growth, base_view = plants[c]
+            rng = np.random.default_rng([seed, c, 2, di])
+            scene, present = _day_scene(base, growth, day, day1, rng)
+            T = _hand_held_pose(scene, base_view, rng)
+            render_seed = int(np.random.SeedSequence([seed, c, 3, di]).generate_state(1)[0])
+            view = Renderer(scene).render(T, np.random.default_rng(render_seed))
+            name = f"c{k:03d}"
+            ids = {g.fruit_id: oid for oid, g in present.items()}
+            yield SeasonCapture(day_text, name, scene, view, ids, _rows(scene, view, present, day_text, name))
+
+
+def iter_fruitlet_season(
+    *,
+    n_clusters: int = 4,
+    days: Sequence[str | dt.date],
+    seed: int,
+    width: int = 1440,
+    height: int = 1080,
+) -> Iterator[SeasonCapture]:
+    """The captures :func:`simulate_fruitlet_season` writes (same arguments and seed -> same
+    captures), with their scenes and rendered views (masks, labels) for tests and evaluation."""
+    camera = default_camera(width, height)
+    day_list, plants, _ = _plants(n_clusters, days, seed, camera)
+    yield from _captures(plants, day_list, seed)
+
+
+def simulate_fruitlet_season(
+    root: str | Path,
+    truth_dir: str | Path,
+    *,
+    n_clusters: int = 4,
+    days: Sequence[str | dt.date],
+    seed: int,
+    width: int = 1440,
+    height: int = 1080,
+) -> list[Path]:
+    """Write a simulated fruitlet season (see the module docstring) and its truth.
+
+    Args:
+        root: the capture root (created; must lie outside ``truth_dir`` and vice versa).
+        truth_dir: where ``fruitlets.csv`` and ``fruitlet_growth.csv`` go.
+        n_clusters: clusters (1..587), each with its own tag id; one capture per cluster per day.
+        days: capture days (dates or ``YYYY-MM-DD``; sorted, duplicates dropped); the first is day 1.
+        seed: same seed -> byte-identical files.
+        width, height: image size in px (``fx`` scales with ``width``).
+
+    Returns:
+        The capture folders, day by day, in capture-name order.
+    """
+    root, truth_dir = Path(root), Path(truth_dir)
+    r, t = root.resolve(), truth_dir.resolve()
+    if r == t or t.is_relative_to(r) or r.is_relative_to(t):
+        raise ValueError(f"truth_dir {truth_dir} must lie outside the capture root {root} (and vice versa)")
+    camera = default_camera(width, height)
+    day_list, plants, tag_ids = _plants(n_clusters, days, seed, camera)
+    root.mkdir(parents=True, exist_ok=True)
+    truth_dir.mkdir(parents=True, exist_ok=True)
+    save_rig(camera.rig, root / "rig.yaml")
+    folders: list[Path] = []
+    rows: list[list[object]] = []
+    for cap in _captures(plants, day_list, seed):
+        folder = root / "fruitlets" / cap.day / cap.capture
+        folder.mkdir(parents=True, exist_ok=True)
+        write_image(folder / "left.png", cap.view.left)
+        write_image(folder / "right.png", cap.view.right)
+        meta = {"source": "smallcrop simulator (fruitlet season)", "day": cap.day}
+        (folder / "meta.yaml").write_text(yaml.safe_dump(meta, sort_keys=True), encoding="utf-8")
+        folders.append(folder)
+        rows.extend(cap.rows)
+
+    with (truth_dir / "fruitlets.csv").open("w", encoding="utf-8", newline="") as fh:
+        writer = csv.writer(fh)
+        writer.writerow(FRUITLET_TRUTH_COLUMNS)
+        writer.writerows(rows)
+    with (truth_dir / "fruitlet_growth.csv").open("w", encoding="utf-8", newline="") as fh:
+        writer = csv.writer(fh)
+        writer.writerow(GROWTH_TRUTH_COLUMNS)
+        for (_, growth, _), tag_id in zip(plants, tag_ids.tolist(), strict=True):
+            for g in growth:
+                writer.writerow(
+                    [
+                        g.fruit_id,
+                        tag_id,
+                        str(g.in_cluster).lower(),
+                        f"{g.diameter_day1_mm:.4f}",
+                        f"{g.rate_mm_per_day:.4f}",
+                        str(g.slow).lower(),
+                        "" if g.abscission_day is None else g.abscission_day.isoformat(),
+                    ]
+                )
+    return folders

@@ -1,0 +1,240 @@
+"""Simulated fruitlet seasons (issue 3, item 1): layout, truth, growth, abscission, tags."""
+
+from __future__ import annotations
+
+import csv
+import datetime as dt
+import re
+from collections import defaultdict
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from smallcrop_pipelines.capture.frames import load_frame, read_image
+from smallcrop_pipelines.capture.rig import load_rig
+from smallcrop_pipelines.sim.apriltag import make_detector
+from smallcrop_pipelines.sim.generate import default_camera
+from smallcrop_pipelines.sim.render import Renderer
+from smallcrop_pipelines.sim.scene import Scene
+from smallcrop_pipelines.sim.season import (
+    FRUITLET_TRUTH_COLUMNS,
+    iter_fruitlet_season,
+    simulate_fruitlet_season,
+)
+
+DAYS = [dt.date(2021, 5, 18), dt.date(2021, 5, 21), dt.date(2021, 5, 25)]
+KW = dict(n_clusters=2, days=DAYS, seed=1, width=480, height=360)
+
+
+@pytest.fixture(scope="module")
+def season(tmp_path_factory):
+    base = tmp_path_factory.mktemp("season")
+    folders = simulate_fruitlet_season(base / "root", base / "truth", **KW)
+    return base, folders
+
+
+@pytest.fixture(scope="module")
+def captures():
+    return list(iter_fruitlet_season(**KW))
+
+
+def _read_csv(path: Path) -> tuple[list[str], list[dict[str, str]]]:
+    with path.open(encoding="utf-8", newline="") as fh:
+        reader = csv.DictReader(fh)
+        return list(reader.fieldnames or []), list(reader)
+
+
+def _all_files(folder: Path) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def test_deterministic(season, tmp_path):
+    base, _ = season
+    simulate_fruitlet_season(tmp_path / "root", tmp_path / "truth", **KW)
+    for sub in ("root", "truth"):
+        a, b = _all_files(base / sub), _all_files(tmp_path / sub)
+        assert a.keys() == b.keys() and a == b
+    # another seed: another season
+    simulate_fruitlet_season(tmp_path / "r2", tmp_path / "t2", **{**KW, "seed": 2, "days": DAYS[:1]})
+    assert (tmp_path / "t2" / "fruitlets.csv").read_bytes() != (base / "truth" / "fruitlets.csv").read_bytes()
+
+
+def test_layout_matches_contract(season):
+    base, folders = season
+    root = base / "root"
+    assert load_rig(root / "rig.yaml").width == 480
+    assert sorted(p.name for p in root.iterdir()) == ["fruitlets", "rig.yaml"]
+    assert sorted(p.name for p in (root / "fruitlets").iterdir()) == [d.isoformat() for d in DAYS]
+    assert len(folders) == KW["n_clusters"] * len(DAYS)
+    for folder in folders:
+        assert folder.parent.parent == root / "fruitlets"
+        assert re.fullmatch(r"[A-Za-z0-9._-]+", folder.name)
+        frame = load_frame(folder, root)
+        assert frame.left.shape == (360, 480, 3) and frame.right.shape == (360, 480, 3)
+    for day in DAYS:
+        names = sorted(p.name for p in (root / "fruitlets" / day.isoformat()).iterdir())
+        assert names == [f"c{k:03d}" for k in range(KW["n_clusters"])]
+    # the truth lies outside the root
+    assert not any(p.name.endswith(".csv") for p in root.rglob("*"))
+
+
+def test_truth_columns_and_values(season):
+    base, _ = season
+    cols, rows = _read_csv(base / "truth" / "fruitlets.csv")
+    assert tuple(cols) == FRUITLET_TRUTH_COLUMNS
+    assert (
+        cols
+        == "day, capture, fruit_id, tag_id, in_cluster, u_px, v_px, diameter_mm, visible_fraction".split(", ")
+    )
+    assert rows
+    for r in rows:
+        assert r["in_cluster"] in ("true", "false")
+        assert 0.0 <= float(r["visible_fraction"]) <= 1.0
+        assert (base / "root" / "fruitlets" / r["day"] / r["capture"]).is_dir()
+    # one tag per capture, distinct per cluster; capture names do not stay tied to a cluster
+    tag_of = defaultdict(set)
+    for r in rows:
+        tag_of[(r["day"], r["capture"])].add(r["tag_id"])
+    assert all(len(v) == 1 for v in tag_of.values())
+    for day in DAYS:
+        assert (
+            len({next(iter(v)) for (d, _), v in tag_of.items() if d == day.isoformat()}) == KW["n_clusters"]
+        )
+    mapping = {d: next(iter(tag_of[(d.isoformat(), "c000")])) for d in DAYS}
+    assert len(set(mapping.values())) > 1, "capture names must be shuffled per day"
+    # day-1 sizes around 5 mm; partly hidden and well visible fruit both occur
+    day1 = [float(r["diameter_mm"]) for r in rows if r["day"] == DAYS[0].isoformat()]
+    assert 4.5 <= min(day1) and max(day1) <= 6.5
+    vis = [float(r["visible_fraction"]) for r in rows if r["in_cluster"] == "true"]
+    assert any(v == 1.0 for v in vis) and any(0.0 < v < 0.99 for v in vis)
+
+
+def test_growth_and_abscission(season):
+    base, _ = season
+    _, rows = _read_csv(base / "truth" / "fruitlets.csv")
+    _, growth = _read_csv(base / "truth" / "fruitlet_growth.csv")
+    by_fruit = {int(g["fruit_id"]): g for g in growth}
+    seen = defaultdict(dict)
+    for r in rows:
+        fid = int(r["fruit_id"])
+        g = by_fruit[fid]
+        assert r["tag_id"] == g["tag_id"] and r["in_cluster"] == g["in_cluster"]  # stable identity
+        seen[fid][dt.date.fromisoformat(r["day"])] = float(r["diameter_mm"])
+    n_abscised = 0
+    rates = []
+    for fid, g in by_fruit.items():
+        absc = dt.date.fromisoformat(g["abscission_day"]) if g["abscission_day"] else None
+        expect_days = [d for d in DAYS if absc is None or d < absc]
+        assert sorted(seen[fid]) == expect_days  # once per day until it abscises, absent after
+        n_abscised += absc is not None
+        rate = float(g["rate_mm_per_day"])
+        rates.append(rate)
+        d1 = seen[fid][DAYS[0]]
+        for day, d in seen[fid].items():
+            assert d == pytest.approx(d1 + rate * (day - DAYS[0]).days, abs=2e-3)
+        if absc is not None:
+            assert g["slow"] == "true"
+    assert n_abscised >= 1
+    rates = np.array(rates)
+    assert np.all(rates >= 0) and np.any(rates <= 0.1) and np.any(rates >= 0.3)
+    slow = np.mean(rates <= 0.1)
+    assert 0.1 <= slow <= 0.45
+
+
+def test_captures_match_written_truth(season, captures):
+    base, _ = season
+    _, rows = _read_csv(base / "truth" / "fruitlets.csv")
+    assert [c.view.left.tobytes() for c in captures] == [
+        read_image(base / "root" / "fruitlets" / c.day / c.capture / "left.png").tobytes() for c in captures
+    ]
+    assert [[str(x) for x in r] for c in captures for r in c.rows] == [
+        [r[k] for k in FRUITLET_TRUTH_COLUMNS] for r in rows
+    ]
+
+
+def test_in_cluster_and_scene_truth(captures):
+    for cap in captures:
+        tag_centre = cap.scene.tags[0].T_world_tag[:3, 3]
+        dist = {True: [], False: []}
+        for r in cap.rows:
+            obj = cap.scene.object_by_id(cap.fruit_object_ids[r[2]])
+            assert obj.kind == "fruitlet"
+            in_cluster = r[4] == "true"
+            assert obj.target is in_cluster
+            dist[in_cluster].append(np.linalg.norm(obj.centre_m - tag_centre))
+            # the truth diameter is the mesh's equatorial diameter (polar axis: first and last vertex)
+            v = obj.mesh.vertices_m
+            axis = (v[0] - v[-1]) / np.linalg.norm(v[0] - v[-1])
+            rel = v - v[-1]
+            perp = np.linalg.norm(rel - np.outer(rel @ axis, axis), axis=1)
+            assert 2000 * perp.max() == pytest.approx(float(r[7]), abs=2e-3)
+        assert dist[True] and dist[False]  # a neighbouring cluster in every scene
+        assert max(dist[True]) < min(dist[False])  # the tag hangs beside the target cluster
+
+
+def test_hand_held_poses(captures):
+    poses = defaultdict(list)
+    for cap in captures:
+        T = cap.view.T_world_camera
+        mid = T[:3, 3] + T[:3, 0] * cap.scene.camera.baseline_m / 2
+        target = np.mean([o.centre_m for o in cap.scene.fruitlets if o.target], axis=0)
+        assert 0.19 <= np.linalg.norm(target - mid) <= 0.37
+        poses[cap.scene.tags[0].tag_id].append(T)
+    for Ts in poses.values():
+        assert len(Ts) == len(DAYS)
+        for i in range(len(Ts)):
+            for j in range(i):
+                assert not np.allclose(Ts[i], Ts[j], atol=1e-3)
+
+
+def test_tag_detected_with_cluster_id(season, captures):
+    base, _ = season
+    detector = make_detector()
+    for cap in captures:
+        folder = base / "root" / "fruitlets" / cap.day / cap.capture
+        tag_ids = {r[3] for r in cap.rows}
+        assert tag_ids == {cap.scene.tags[0].tag_id}
+        for side in ("left", "right"):
+            img = read_image(folder / f"{side}.png")
+            found = [d.tag_id for d in detector.detect(cv2.cvtColor(img, cv2.COLOR_RGB2GRAY))]
+            assert found == [cap.scene.tags[0].tag_id]
+
+
+def test_centres_in_masks_and_visible_fraction(captures):
+    n_checked = n_hit = 0
+    for ci, cap in enumerate(captures):
+        id_to_label = {v: k for k, v in cap.view.label_to_id.items()}
+        T = cap.view.T_world_camera
+        for r in cap.rows:
+            oid = cap.fruit_object_ids[r[2]]
+            obj = cap.scene.object_by_id(oid)
+            u, v, frac = float(r[5]), float(r[6]), float(r[8])
+            ui, vi = int(round(u)), int(round(v))
+            if frac > 0.5:
+                n_checked += 1
+                if cap.view.instance_mask[vi, ui] == id_to_label[oid]:
+                    n_hit += 1
+                else:  # only another object nearer to the camera may hide the centre
+                    z_centre = (obj.centre_m - T[:3, 3]) @ T[:3, 2]
+                    assert cap.view.depth_m[vi, ui] < z_centre - obj.diameter_mm / 2000 * 0.5
+            if ci < 2:  # independent check: render the fruit alone with the full renderer
+                alone = Scene(cap.scene.camera, cap.scene.camera_start, (obj,))
+                view = Renderer(alone).render(T, np.random.default_rng(0))
+                n_alone = int(np.count_nonzero(view.kind_mask == 1))
+                n_vis = int(np.count_nonzero(cap.view.instance_mask == id_to_label[oid]))
+                assert frac == pytest.approx(n_vis / n_alone if n_alone else 0.0, abs=1e-4)
+                if 0 <= ui < 480 and 0 <= vi < 360:
+                    assert view.kind_mask[vi, ui] == 1  # the centre projects inside the silhouette
+    assert n_checked >= 5 and n_hit >= 0.8 * n_checked
+
+
+def test_bad_arguments(tmp_path):
+    with pytest.raises(ValueError):
+        simulate_fruitlet_season(tmp_path / "r", tmp_path / "r" / "truth", **KW)
+    with pytest.raises(ValueError):
+        simulate_fruitlet_season(tmp_path / "r", tmp_path / "t", **{**KW, "days": []})
+    with pytest.raises(ValueError):
+        simulate_fruitlet_season(tmp_path / "r", tmp_path / "t", **{**KW, "n_clusters": 0})
+    assert default_camera(480, 360).width == 480
