@@ -69,8 +69,9 @@ def seed_sites(**overrides) -> pd.DataFrame:
 
 
 def test_valid_rows_pass_and_extra_columns_are_welcome():
-    validate_rows("seed_sites", seed_sites(radius_mm=[1.0, 2.0]))
-    validate_rows("seed_sites", seed_sites(x=[1, 2]))  # ints fit DOUBLE
+    # acceptance: validate_rows returns None and raises nothing for these
+    assert validate_rows("seed_sites", seed_sites(radius_mm=[1.0, 2.0])) is None
+    assert validate_rows("seed_sites", seed_sites(x=[1, 2])) is None  # ints fit DOUBLE
 
 
 def test_missing_column_names_table_and_column():
@@ -125,10 +126,12 @@ def test_wrong_type_names_table_and_column(table, rows, column):
 
 
 def test_nullable_and_integral_values_are_accepted():
-    validate_rows("seed_scan_counts", pd.DataFrame({"image": ["a", "b"], "seed_count": [3.0, np.nan]}))
-    validate_rows(
-        "seed_scan_counts", pd.DataFrame({"image": ["a"], "seed_count": pd.array([3], dtype="Int64")})
+    assert (
+        validate_rows("seed_scan_counts", pd.DataFrame({"image": ["a", "b"], "seed_count": [3.0, np.nan]}))
+        is None
     )
+    nullable_int = pd.DataFrame({"image": ["a"], "seed_count": pd.array([3], dtype="Int64")})
+    assert validate_rows("seed_scan_counts", nullable_int) is None
     growth = pd.DataFrame(
         {
             "source": ["vision"],
@@ -142,7 +145,7 @@ def test_nullable_and_integral_values_are_accepted():
             "predicted_abscise": [None],
         }
     )
-    validate_rows("fruitlet_growth", growth)
+    assert validate_rows("fruitlet_growth", growth) is None
 
 
 def test_unknown_table_and_non_frame():
