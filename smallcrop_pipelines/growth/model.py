@@ -60,6 +60,8 @@ from collections.abc import Iterable
 import numpy as np
 import pandas as pd
 
+from smallcrop_pipelines.storage.schema import TABLES
+
 #: Growths with a Z-score magnitude above this are outliers (thesis §5.3.2, §5.3.4).
 Z_THRESHOLD = 3.0
 #: The Z-score rule applies only to a day pair with at least this many growths (CONTRACTS.md §6).
@@ -69,30 +71,11 @@ TOP_PERCENT = 15
 #: A fruitlet growing at less than this fraction of the MFG is predicted to abscise (thesis §5.1).
 ABSCISE_FRACTION = 0.5
 
-#: Columns of :func:`fruitlet_growth`'s frame: the contract's (CONTRACTS.md §6), then ``outlier``.
-GROWTH_COLUMNS: tuple[str, ...] = (
-    "source",
-    "track_id",
-    "tag_id",
-    "start_day",
-    "end_day",
-    "start_mm",
-    "end_mm",
-    "growth_mm",
-    "predicted_abscise",
-    "outlier",
-)
-#: Columns of :func:`growth_summary`'s frame, in contract order (CONTRACTS.md §6).
-SUMMARY_COLUMNS: tuple[str, ...] = (
-    "source",
-    "start_day",
-    "end_day",
-    "n_fruitlets",
-    "n_missing",
-    "n_outliers",
-    "mfg_mm",
-    "abscise_percent",
-)
+#: Columns of :func:`fruitlet_growth`'s frame: the contract's (CONTRACTS.md §6, from the one
+#: registry in :mod:`smallcrop_pipelines.storage.schema`), then ``outlier``.
+GROWTH_COLUMNS: tuple[str, ...] = (*TABLES["fruitlet_growth"], "outlier")
+#: Columns of :func:`growth_summary`'s frame, in contract order.
+SUMMARY_COLUMNS: tuple[str, ...] = tuple(TABLES["growth_summary"])
 #: The columns :func:`fruitlet_growth` needs in its input (more are ignored).
 MEASUREMENT_COLUMNS: tuple[str, ...] = ("track_id", "tag_id", "day", "diameter_mm")
 

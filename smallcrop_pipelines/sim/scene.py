@@ -211,16 +211,9 @@ class CameraSpec:
         return self.rig.K
 
     def to_dict(self) -> dict[str, Any]:
-        return {
-            "width": int(self.width),
-            "height": int(self.height),
-            "fx": float(self.fx),
-            "fy": float(self.fy),
-            "cx": float(self.cx),
-            "cy": float(self.cy),
-            "baseline_m": float(self.baseline_m),
-            "depth_noise_m": float(self.depth_noise_m),
-        }
+        """The ``camera:`` mapping of scene.yaml: the rig's fields (no ``cx_right``) plus depth noise."""
+        rig = {k: v for k, v in self.rig.to_dict().items() if k != "cx_right"}
+        return {**rig, "depth_noise_m": float(self.depth_noise_m)}
 
 
 @dataclass(frozen=True, eq=False)
