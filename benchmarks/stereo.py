@@ -83,7 +83,9 @@ def format_pipeline(result: dict[str, float]) -> str:
     )
 
 
-def write_section(text: str) -> None:
+def write_section(text: str, begin: str = BEGIN, end: str = END) -> None:
+    """Replace the ``begin``..``end`` block of BENCHMARKS.md by ``text`` (append it when missing)."""
+    BEGIN, END = begin, end  # noqa: N806 - the markers of this block
     path = REPO / "BENCHMARKS.md"
     current = path.read_text(encoding="utf-8") if path.is_file() else "# Benchmarks\n"
     block = f"{BEGIN}\n{text}\n{END}"

@@ -6,3 +6,9 @@ camera:
 disparity:
   kind: sgbm
   config: {}
+segmentation:      # fruitlet detection + masks: classical | maskrcnn (config: {weights_path: ...})
+  kind: classical
+  config: {}
+association:       # cross-day fruitlet matching: hungarian
+  kind: hungarian
+  config: {}

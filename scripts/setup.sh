@@ -17,11 +17,13 @@ if [ ! -x .venv/bin/python ]; then
   echo "[setup] creating virtual environment .venv"
   "$PY" -m venv .venv
 fi
-# Install the CPU build of torch first when it is not there yet: a bare 'torch' would pull a
-# several-GB CUDA build.
-if ! .venv/bin/python -c "import torch" 2>/dev/null; then
-  echo "[setup] installing torch (CPU build)"
-  .venv/bin/pip install -q "torch==2.13.0"
+# Install torch and torchvision first, as the matching pair that lies on this project's machines'
+# disk (torchvision's compiled ops import only beside the torch they were built for; a bare
+# 'torch' could pull another build of several GB).
+TORCH=2.14.1 TORCHVISION=0.29.1
+if ! .venv/bin/python -c "import torch, torchvision, sys; sys.exit(not (torch.__version__.startswith('$TORCH') and torchvision.__version__.startswith('$TORCHVISION')))" 2>/dev/null; then
+  echo "[setup] installing torch $TORCH and torchvision $TORCHVISION"
+  .venv/bin/pip install -q "torch==$TORCH" "torchvision==$TORCHVISION"
 fi
 echo "[setup] installing smallcrop and its dependencies"
 .venv/bin/pip install -q -e ".[dev]"

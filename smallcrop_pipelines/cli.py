@@ -18,11 +18,9 @@ from smallcrop_pipelines.errors import InputError
 NOT_YET = {
     # command -> the issue that will implement it (said plainly instead of faking a result)
     ("simulate", "sorghum"): "the sorghum panicle simulator (sorghum counting issue)",
-    ("run", "fruitlets"): "fruitlet sizing (issue 3); `smallcrop run stereo` runs the stereo stage",
     ("run", "sorghum"): "sorghum seed counting; `smallcrop run stereo` runs the stereo stage",
     ("run", "seed-scans"): "seed-scan counting (sorghum counting issue)",
     ("run", "nbv"): "next-best-view planning (ch. 6 issue)",
-    ("report",): "the season report (issue 3)",
 }
 
 
@@ -69,6 +67,13 @@ def _parser() -> argparse.ArgumentParser:
     captures.add_argument("--truth", required=True)
     captures.add_argument("--captures", type=int, default=4)
     captures.add_argument("--seed", type=int, default=0)
+    coco = sim_sub.add_parser("coco", help="a simulated fruitlet season as COCO instance-segmentation labels")
+    coco.add_argument("--out", required=True, help="dataset folder: annotations.json + images/")
+    coco.add_argument("--clusters", type=int, default=4)
+    coco.add_argument("--days", default=None, help="YYYY-MM-DD,... (default: as simulate fruitlets)")
+    coco.add_argument("--seed", type=int, default=0)
+    coco.add_argument("--width", type=int, default=1440)
+    coco.add_argument("--height", type=int, default=1080)
 
     run = sub.add_parser("run", help="run a pipeline through Dagster")
     run_sub = run.add_subparsers(dest="pipeline", required=True)
@@ -199,6 +204,32 @@ def cmd_run_stereo(args: argparse.Namespace) -> int:
     return _print_summary(summary, Path(args.out))
 
 
+def cmd_run_fruitlets(args: argparse.Namespace) -> int:
+    from smallcrop_pipelines.runner import failure_reason, run_fruitlets
+
+    summary, season = run_fruitlets(args.captures, args.out, env=os.environ.get("SMALLCROP_ENV", "local"))
+    status = _print_summary(summary, Path(args.out))
+    if not season.success:
+        raise CommandError(f"run fruitlets: season: {failure_reason(season)}")
+    _print_fruitlet_outcomes(Path(args.out))
+    _print_growth(Path(args.out), "vision")
+    return status
+
+
+def _print_fruitlet_outcomes(out: Path) -> None:
+    from smallcrop_pipelines.storage.tables import TableStore
+
+    store = TableStore(out / "smallcrop.duckdb")
+    if "fruitlet_captures" not in store.tables():
+        return
+    caps = store.read("fruitlet_captures")
+    sizes = store.read("fruitlet_sizes") if "fruitlet_sizes" in store.tables() else None
+    n_sized = int(sizes["diameter_mm"].notna().sum()) if sizes is not None and len(sizes) else 0
+    print(f"fruitlets: {len(caps)} capture(s), {n_sized} fruitlet(s) sized")
+    for row in caps[caps["status"] != "ok"].itertuples():
+        print(f"  {row.relpath}: {row.status}: {row.error}")
+
+
 def cmd_run_calipers(args: argparse.Namespace) -> int:
     from smallcrop_pipelines.runner import failure_reason, run_calipers
 
@@ -209,6 +240,23 @@ def cmd_run_calipers(args: argparse.Namespace) -> int:
     print(
         f"caliper growth written to {Path(args.out) / 'smallcrop.duckdb'} (fruitlet_growth, growth_summary)"
     )
+    return 0
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from smallcrop_pipelines.runner import failure_reason, run_report
+
+    out = Path(args.out).resolve()
+    result = run_report(out, env=os.environ.get("SMALLCROP_ENV", "local"))
+    if not result.success:
+        raise CommandError(f"report: {failure_reason(result)}")
+    metadata = {}
+    for event in result.get_asset_materialization_events():
+        if event.asset_key and event.asset_key.path[-1] == "season_report":
+            metadata = event.materialization.metadata
+    figures = getattr(metadata.get("figures"), "value", "?")
+    notes = getattr(metadata.get("no_data"), "value", None) or []
+    print(f"wrote {out / 'report.html'} ({figures} figure(s) beside it, {len(notes)} 'no data' note(s))")
     return 0
 
 
@@ -248,21 +296,23 @@ def cmd_simulate_scene(args: argparse.Namespace) -> int:
 DEFAULT_SEASON_DAYS = "2024-05-06,2024-05-09,2024-05-13"
 
 
-def cmd_simulate_fruitlets(args: argparse.Namespace) -> int:
+def _season_days(text: str | None, command: str) -> list:
+    """``--days YYYY-MM-DD,...`` (default :data:`DEFAULT_SEASON_DAYS`) as dates."""
     import datetime as dt
+
+    try:
+        return [
+            dt.date.fromisoformat(d.strip()) for d in (text or DEFAULT_SEASON_DAYS).split(",") if d.strip()
+        ]
+    except ValueError:
+        raise CommandError(f"{command}: --days must be YYYY-MM-DD,YYYY-MM-DD,... (got {text!r})") from None
+
+
+def cmd_simulate_fruitlets(args: argparse.Namespace) -> int:
 
     from smallcrop_pipelines.sim.season import simulate_fruitlet_season
 
-    try:
-        days = [
-            dt.date.fromisoformat(d.strip())
-            for d in (args.days or DEFAULT_SEASON_DAYS).split(",")
-            if d.strip()
-        ]
-    except ValueError:
-        raise CommandError(
-            f"simulate fruitlets: --days must be YYYY-MM-DD,YYYY-MM-DD,... (got {args.days!r})"
-        ) from None
+    days = _season_days(args.days, "simulate fruitlets")
     clusters = 4 if args.clusters is None else args.clusters
     start = time.perf_counter()
     written = simulate_fruitlet_season(args.out, args.truth, n_clusters=clusters, days=days, seed=args.seed)
@@ -281,10 +331,38 @@ def cmd_simulate_captures(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_simulate_coco(args: argparse.Namespace) -> int:
+
+    from smallcrop_pipelines.sim.coco import export_fruitlet_coco
+
+    days = _season_days(args.days, "simulate coco")
+    if args.width < 16 or args.height < 16:
+        raise CommandError(
+            f"simulate coco: --width and --height must be >= 16 (got {args.width}x{args.height})"
+        )
+    start = time.perf_counter()
+    done = export_fruitlet_coco(
+        args.out, n_clusters=args.clusters, days=days, seed=args.seed, width=args.width, height=args.height
+    )
+    print(
+        f"wrote {done.n_images} image(s) with {done.n_annotations} fruitlet mask(s) ({done.n_cluster} "
+        f"fruitlet_cluster, {done.n_other} fruitlet_other) to {done.annotations_path} "
+        f"in {time.perf_counter() - start:.0f} s"
+    )
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
-    from smallcrop_pipelines.runner import failure_reason, run_calipers, run_captures
+    from smallcrop_pipelines.runner import (
+        failure_reason,
+        run_calipers,
+        run_captures,
+        run_fruitlets,
+        run_report,
+    )
     from smallcrop_pipelines.sim.calipers import simulate_caliper_season
     from smallcrop_pipelines.sim.generate import simulate_captures
+    from smallcrop_pipelines.sim.season import simulate_fruitlet_season
 
     out = Path(args.out).resolve()
     captures, truth = out / "sim" / "captures", out / "sim" / "truth"
@@ -292,8 +370,22 @@ def cmd_demo(args: argparse.Namespace) -> int:
     print(f"[demo] simulating {args.captures} stereo capture(s) (seed {args.seed}) into {captures}")
     simulate_captures(captures, truth, n_captures=args.captures, seed=args.seed)
     print(f"[demo] running the stereo pipeline through Dagster (instance: {out / '.dagster'})")
-    summary = run_captures(captures, out, env="sim", extra_assets=[])
-    status = _print_summary(summary, out)
+    status = _print_summary(run_captures(captures, out, env="sim", extra_assets=[]), out)
+
+    season_root, season_truth = out / "sim" / "season", out / "sim" / "season_truth"
+    days = ["2024-05-01", "2024-05-04"]
+    print(f"[demo] simulating a fruitlet season: 3 clusters on {', '.join(days)} into {season_root}")
+    simulate_fruitlet_season(season_root, season_truth, n_clusters=3, days=days, seed=args.seed)
+    print("[demo] running the fruitlet pipeline (tags, masks, sizes, tracks, growth) through Dagster")
+    summary, season = run_fruitlets(season_root, out, env="sim")
+    status = _print_summary(summary, out) or status
+    if not season.success:
+        print(f"smallcrop: demo: fruitlet season failed: {failure_reason(season)}", file=sys.stderr)
+        status = status or 1
+    else:
+        _print_fruitlet_outcomes(out)
+        _print_growth(out, "vision")
+
     calipers = out / "sim" / "calipers.csv"
     simulate_caliper_season(calipers, seed=args.seed)
     print(f"[demo] running the growth model on a simulated caliper season ({calipers})")
@@ -303,14 +395,16 @@ def cmd_demo(args: argparse.Namespace) -> int:
         status = status or 1
     else:
         _print_growth(out, "caliper")
+    report = run_report(out, env="sim")
+    if report.success:
+        print(f"[demo] season report: {out / 'report.html'}")
+    else:
+        print(f"smallcrop: demo: report failed: {failure_reason(report)}", file=sys.stderr)
+        status = status or 1
     print(f"[demo] finished in {time.perf_counter() - start:.0f} s")
-    print("[demo] pipelines run: stereo (rectified frames, disparities, stereo_frames, frame poses);")
-    print(
-        "[demo]   growth model on caliper readings (caliper_measurements, fruitlet_growth, growth_summary)."
-    )
-    print(
-        "[demo] not yet in the demo: fruitlet sizing from images, sorghum counting, next-best-view (open issues)."
-    )
+    print("[demo] pipelines run: stereo; fruitlets (cluster_tags, fruitlet_masks, fruitlet_sizes,")
+    print("[demo]   fruitlet_tracks); growth model on vision and caliper data; the season report.")
+    print("[demo] not yet in the demo: sorghum counting, next-best-view (open issues).")
     print(f"[demo] tables: {out / 'smallcrop.duckdb'}   arrays: {out / 'smallcrop.zarr'}")
     print(f"[demo] open the runs, logs and asset graph in the Dagster UI:  smallcrop ui --out {out}")
     return status
@@ -352,10 +446,13 @@ def main(argv: list[str] | None = None) -> int:
             ("disparity",): cmd_disparity,
             ("calibrate",): cmd_calibrate,
             ("run", "stereo"): cmd_run_stereo,
+            ("run", "fruitlets"): cmd_run_fruitlets,
             ("run", "calipers"): cmd_run_calipers,
+            ("report",): cmd_report,
             ("simulate", "scene"): cmd_simulate_scene,
             ("simulate", "fruitlets"): cmd_simulate_fruitlets,
             ("simulate", "captures"): cmd_simulate_captures,
+            ("simulate", "coco"): cmd_simulate_coco,
             ("ui",): cmd_ui,
         }[key]
         return handler(args)

@@ -20,7 +20,10 @@ import dagster as dg
 import yaml
 
 from smallcrop_pipelines.assets.captures import CAPTURES, build_capture_sensor
-from smallcrop_pipelines.assets.growth import GROWTH_ASSETS
+from smallcrop_pipelines.assets.fruitlets import FRUITLET_ASSETS, FRUITLET_CAPTURE_ASSETS, fruitlet_tracks
+from smallcrop_pipelines.assets.growth import GROWTH_ASSETS, fruitlet_growth, growth_summary
+from smallcrop_pipelines.assets.report import REPORT_ASSETS, REPORT_JOB_ASSETS, build_report_schedule
+from smallcrop_pipelines.assets.segmentation import SEGMENTATION_ASSETS
 from smallcrop_pipelines.assets.stereo import (
     STEREO_ASSETS,
     disparities,
@@ -28,13 +31,20 @@ from smallcrop_pipelines.assets.stereo import (
     rectified_frames,
     stereo_frames,
 )
+from smallcrop_pipelines.resources.association import ASSOCIATION_BACKENDS
 from smallcrop_pipelines.resources.cameras import ReplayStereoCamera
 from smallcrop_pipelines.resources.disparity import DISPARITY_BACKENDS
+from smallcrop_pipelines.resources.segmentation import SEGMENTATION_BACKENDS
 from smallcrop_pipelines.resources.stores import stores_for_out
 
 PRESETS_DIR = Path(os.environ.get("SMALLCROP_RESOURCES", Path(__file__).resolve().parents[1] / "resources"))
 # Used when the package is installed without the repository's resources/ folder.
-DEFAULT_PRESET: dict[str, Any] = {"camera": {"kind": "replay"}, "disparity": {"kind": "sgbm", "config": {}}}
+DEFAULT_PRESET: dict[str, Any] = {
+    "camera": {"kind": "replay"},
+    "disparity": {"kind": "sgbm", "config": {}},
+    "segmentation": {"kind": "classical", "config": {}},
+    "association": {"kind": "hungarian", "config": {}},
+}
 CAMERA_KINDS = {"replay": ReplayStereoCamera}
 
 stereo_job = dg.define_asset_job(
@@ -42,6 +52,27 @@ stereo_job = dg.define_asset_job(
     selection=dg.AssetSelection.assets(rectified_frames, disparities, stereo_frames, frame_poses),
     partitions_def=CAPTURES,
     description="Per capture: rectified pair, disparity, the stereo_frames row and the frame pose.",
+)
+
+capture_job = dg.define_asset_job(
+    name="captures",
+    selection=dg.AssetSelection.assets(
+        rectified_frames, disparities, stereo_frames, frame_poses, *FRUITLET_CAPTURE_ASSETS
+    ),
+    partitions_def=CAPTURES,
+    description="Per capture, everything its layout section needs: the stereo stage, then (fruitlets/) tags, masks, sizes.",
+)
+
+season_job = dg.define_asset_job(
+    name="season",
+    selection=dg.AssetSelection.assets(fruitlet_tracks, fruitlet_growth, growth_summary),
+    description="Across captures: fruitlet tracks, then the growth tables for every source.",
+)
+
+report_job = dg.define_asset_job(
+    name="report",
+    selection=dg.AssetSelection.assets(*REPORT_JOB_ASSETS),
+    description="Recompute the growth tables from the stored measurements and write OUT/report.html.",
 )
 
 growth_job = dg.define_asset_job(
@@ -72,7 +103,7 @@ def load_preset(env: str) -> dict[str, Any]:
 def _choose(
     preset: dict[str, Any], name: str, kinds: dict[str, type], **extra: Any
 ) -> dg.ConfigurableResource:
-    entry = preset.get(name) or {}
+    entry = preset.get(name) or DEFAULT_PRESET.get(name) or {}
     kind = entry.get("kind")
     if kind not in kinds:
         raise ValueError(f"resource preset: {name}.kind must be one of {sorted(kinds)} (got {kind!r})")
@@ -85,6 +116,8 @@ def build_resources(captures: str | Path, out: str | Path, env: str = "local") -
     return {
         "camera": _choose(preset, "camera", CAMERA_KINDS, root=str(captures)),
         "disparity": _choose(preset, "disparity", DISPARITY_BACKENDS),
+        "segmentation": _choose(preset, "segmentation", SEGMENTATION_BACKENDS),
+        "association": _choose(preset, "association", ASSOCIATION_BACKENDS),
         **stores_for_out(out),
     }
 
@@ -97,9 +130,10 @@ def build_definitions(
     out = out or os.environ.get("SMALLCROP_OUT", "out")
     env = env or os.environ.get("SMALLCROP_ENV", "local")
     return dg.Definitions(
-        assets=[*STEREO_ASSETS, *GROWTH_ASSETS],
-        jobs=[stereo_job, growth_job],
-        sensors=[build_capture_sensor(stereo_job)],
+        assets=[*STEREO_ASSETS, *FRUITLET_ASSETS, *GROWTH_ASSETS, *REPORT_ASSETS, *SEGMENTATION_ASSETS],
+        jobs=[stereo_job, capture_job, season_job, growth_job, report_job],
+        schedules=[build_report_schedule(report_job)],
+        sensors=[build_capture_sensor(capture_job)],
         resources=build_resources(captures, out, env),
     )
 

@@ -153,6 +153,7 @@ def run_captures(
     sections: Iterable[str] = STEREO_SECTIONS,
     env: str = "local",
     extra_assets: Iterable[dg.AssetKey] = (),
+    section_assets: dict[str, tuple[dg.AssetKey, ...]] | None = None,
     progress: Callable[[str], None] = print,
 ) -> RunSummary:
     """Register the captures under ``captures`` and materialise their new or changed assets.
@@ -163,9 +164,12 @@ def run_captures(
         sections: layout sections to run.
         env: the resource preset.
         extra_assets: more per-capture assets to materialise for every capture that runs.
+        section_assets: the per-capture assets of each section to keep up to date (default: the
+            stereo chain only; see :func:`~smallcrop_pipelines.assets.captures.plan_capture_runs`).
         progress: where one-line progress messages go.
     """
-    from smallcrop_pipelines.definitions import build_definitions, stereo_job
+    from smallcrop_pipelines.assets.captures import STEREO_ONLY
+    from smallcrop_pipelines.definitions import build_definitions, capture_job
 
     captures, out = Path(captures).resolve(), Path(out).resolve()
     out.mkdir(parents=True, exist_ok=True)
@@ -173,8 +177,10 @@ def run_captures(
     instance = open_instance(out)
     release_stale_claims(instance, progress)
     defs = build_definitions(captures, out, env)
-    job = defs.resolve_job_def(stereo_job.name)
-    plan: CapturePlan = plan_capture_runs(instance, captures, sections)
+    job = defs.resolve_job_def(capture_job.name)
+    plan: CapturePlan = plan_capture_runs(
+        instance, captures, sections, STEREO_ONLY if section_assets is None else section_assets
+    )
     summary = RunSummary(problems=[str(p) for p in plan.problems])
     for problem in plan.problems:
         progress(f"skipped (does not match the layout): {problem}")
@@ -208,7 +214,63 @@ def run_captures(
             reason = failure_reason(result)
             summary.failed.append((run.ref.relpath, reason))
             progress(f"    FAILED {run.ref.relpath}: {reason}")
+            record_failed_capture(out, run.ref, run.versions.images, reason)
     return summary
+
+
+def record_failed_capture(out: str | Path, ref, fingerprint: str, reason: str) -> None:
+    """Give a failed capture its row in the ``captures`` table (``status = 'failed'``, the reason).
+
+    Its earlier results stay as they were (a capture that ran before and now fails keeps them
+    until it runs again); a later successful run replaces this row.
+    """
+    import pandas as pd
+
+    from smallcrop_pipelines.resources.stores import stores_for_out
+
+    row = pd.DataFrame(
+        [
+            {
+                "capture_key": ref.key,
+                "section": ref.section,
+                "relpath": ref.relpath,
+                "day": ref.day,
+                "group_name": ref.group,
+                "fingerprint": fingerprint,
+                "registered_at": pd.Timestamp.now(tz="UTC").tz_localize(None),
+                "status": "failed",
+                "error": reason,
+            }
+        ]
+    )
+    stores_for_out(out)["tables"].replace_partition("captures", row, key={"capture_key": ref.key})
+
+
+def run_fruitlets(
+    captures: str | Path, out: str | Path, *, env: str = "local", progress: Callable[[str], None] = print
+) -> tuple[RunSummary, dg.ExecuteInProcessResult]:
+    """The fruitlet pipeline: every new or changed capture of ``fruitlets/`` (one run each: stereo,
+    tags, masks, sizes), then one ``season`` run (tracks and growth tables over all captures).
+
+    Returns:
+        The per-capture summary and the season run's result.
+    """
+    from smallcrop_pipelines.assets.captures import SECTION_ASSETS
+    from smallcrop_pipelines.definitions import build_definitions, season_job
+
+    summary = run_captures(
+        captures, out, sections=("fruitlets",), env=env, section_assets=SECTION_ASSETS, progress=progress
+    )
+    progress("season: fruitlet tracks and growth tables")
+    defs = build_definitions(Path(captures).resolve(), Path(out).resolve(), env)
+    result = defs.resolve_job_def(season_job.name).execute_in_process(
+        instance=open_instance(out),
+        raise_on_error=False,
+        run_config=QUIET_RUN_CONFIG,
+        tags={"smallcrop/season": str(captures), PID_TAG: str(os.getpid()), HOST_TAG: socket.gethostname()},
+    )
+    summary.run_ids.append(result.run_id)
+    return summary, result
 
 
 def run_calipers(csv: str | Path, out: str | Path, *, env: str = "local") -> dg.ExecuteInProcessResult:
@@ -229,4 +291,54 @@ def run_calipers(csv: str | Path, out: str | Path, *, env: str = "local") -> dg.
             "ops": {"caliper_measurements": {"config": {"csv": str(Path(csv).resolve())}}},
         },
         tags={"smallcrop/calipers": str(csv), PID_TAG: str(os.getpid()), HOST_TAG: socket.gethostname()},
+    )
+
+
+def report_definitions(out: str | Path, *, env: str = "local") -> tuple[dg.Definitions, str]:
+    """The code location's definitions for ``OUT`` and the name of its ``report`` job.
+
+    Uses the ``report`` job of :func:`~smallcrop_pipelines.definitions.build_definitions` when the
+    code location wires one; otherwise a small code location with the growth and report assets
+    and that job alone (same asset keys, so the runs and materialisations are the same in the UI).
+    """
+    from smallcrop_pipelines.assets.growth import GROWTH_ASSETS
+    from smallcrop_pipelines.assets.report import REPORT_ASSETS, REPORT_JOB_ASSETS, REPORT_JOB_NAME
+    from smallcrop_pipelines.definitions import build_definitions
+    from smallcrop_pipelines.resources.stores import stores_for_out
+
+    out = Path(out).resolve()
+    settings = read_settings(out)
+    defs = build_definitions(settings.get("captures", str(out / "captures")), out, env)
+    if any(getattr(job, "name", None) == REPORT_JOB_NAME for job in defs.jobs or ()):
+        return defs, REPORT_JOB_NAME
+    job = dg.define_asset_job(name=REPORT_JOB_NAME, selection=dg.AssetSelection.assets(*REPORT_JOB_ASSETS))
+    defs = dg.Definitions(assets=[*GROWTH_ASSETS, *REPORT_ASSETS], jobs=[job], resources=stores_for_out(out))
+    return defs, REPORT_JOB_NAME
+
+
+def run_report(out: str | Path, *, env: str = "local") -> dg.ExecuteInProcessResult:
+    """Recompute the growth tables from what ``OUT`` holds and write ``OUT/report.html`` through
+    Dagster (the ``report`` job: ``fruitlet_growth``, ``growth_summary``, ``season_report``).
+
+    Raises:
+        FileNotFoundError: ``OUT`` holds no result tables at all (nothing is created then).
+    """
+    from smallcrop_pipelines.resources.stores import TABLES_NAME
+    from smallcrop_pipelines.storage.tables import TableStore
+
+    out = Path(out).resolve()
+    database = out / TABLES_NAME
+    if not database.is_file() or not TableStore(database).tables():
+        raise FileNotFoundError(
+            f"{database}: no result tables to report on; run a pipeline into {out} first "
+            "(e.g. smallcrop run calipers --csv FILE --out OUT)"
+        )
+    instance = open_instance(out)
+    release_stale_claims(instance)
+    defs, job_name = report_definitions(out, env=env)
+    return defs.resolve_job_def(job_name).execute_in_process(
+        instance=instance,
+        raise_on_error=False,
+        run_config=QUIET_RUN_CONFIG,
+        tags={"smallcrop/report": str(out), PID_TAG: str(os.getpid()), HOST_TAG: socket.gethostname()},
     )

@@ -50,8 +50,6 @@ def test_disparity_command_bad_rig_is_one_line(tmp_path, capsys):
 @pytest.mark.parametrize(
     "argv",
     [
-        ["report", "--out", "x"],
-        ["run", "fruitlets", "--captures", "c", "--out", "o"],
         ["simulate", "sorghum", "--out", "r", "--truth", "t"],
     ],
 )
@@ -127,15 +125,21 @@ def test_demo_runs_end_to_end(tmp_path, capsys):
     assert "smallcrop ui --out" in printed and "2 capture(s) processed" in printed
     from smallcrop_pipelines.storage.tables import TableStore
 
-    rows = TableStore(out / "smallcrop.duckdb").read("stereo_frames")
-    assert len(rows) == 2
+    store = TableStore(out / "smallcrop.duckdb")
+    rows = store.read("stereo_frames")
+    assert len(rows) == 2 + 6  # the stereo captures + the fruitlet season (3 clusters x 2 days)
     # flash captures: dark, textureless background is invalid; the lit plant must match
     assert (rows.valid_fraction > 0.1).all()
     assert rows.median_depth_m.between(0.18, 0.36).all()  # the simulated hand-held range
+    assert (store.read("fruitlet_captures")["status"] == "ok").all()
+    assert store.read("fruitlet_sizes")["diameter_mm"].notna().sum() >= 6
+    assert len(store.read("growth_summary", where={"source": "vision"})) == 1
+    assert (out / "report.html").is_file() and "season report" in printed
     # a second demo run into the same OUT re-simulates identical files and so runs nothing
     shutil.rmtree(out / "sim")
     assert main(["demo", "--out", str(out), "--captures", "2"]) == 0
-    assert "2 capture(s) unchanged" in capsys.readouterr().out
+    again = capsys.readouterr().out
+    assert "2 capture(s) unchanged" in again and "6 capture(s) unchanged" in again
 
 
 def test_simulate_fruitlets_writes_the_contract_layout(tmp_path, capsys):

@@ -36,6 +36,19 @@ STEREO_SECTIONS = ("fruitlets", "sorghum")
 # depends on the images and the rig; frame_poses only on pose.txt.
 IMAGE_ASSETS = (dg.AssetKey("rectified_frames"), dg.AssetKey("disparities"), dg.AssetKey("stereo_frames"))
 POSE_ASSETS = (dg.AssetKey("frame_poses"),)
+#: Per-capture assets of each pipeline beyond the stereo chain, in run order, per layout section.
+FRUITLET_CAPTURE_ASSETS = (
+    dg.AssetKey("cluster_tags"),
+    dg.AssetKey("fruitlet_masks"),
+    dg.AssetKey("fruitlet_sizes"),
+)
+#: What a full run does per section (images + rig -> these): the sensor's plan.
+SECTION_ASSETS: dict[str, tuple[dg.AssetKey, ...]] = {
+    "fruitlets": IMAGE_ASSETS + FRUITLET_CAPTURE_ASSETS,
+    "sorghum": IMAGE_ASSETS,
+}
+#: Only the stereo chain, whatever the section (``smallcrop run stereo``).
+STEREO_ONLY: dict[str, tuple[dg.AssetKey, ...]] = {"fruitlets": IMAGE_ASSETS, "sorghum": IMAGE_ASSETS}
 VERSION_SOURCES = {IMAGE_ASSETS[0]: "images", POSE_ASSETS[0]: "pose"}
 DATA_VERSION_TAG = "dagster/data_version"
 
@@ -85,7 +98,10 @@ def recorded_data_versions(instance: dg.DagsterInstance, asset_key: dg.AssetKey)
 
 
 def plan_capture_runs(
-    instance: dg.DagsterInstance, root: str | Path, sections: Iterable[str] = STEREO_SECTIONS
+    instance: dg.DagsterInstance,
+    root: str | Path,
+    sections: Iterable[str] = STEREO_SECTIONS,
+    section_assets: dict[str, tuple[dg.AssetKey, ...]] | None = None,
 ) -> CapturePlan:
     """Plan the per-capture runs for a capture root (see the module docstring).
 
@@ -93,6 +109,9 @@ def plan_capture_runs(
         instance: the Dagster instance holding the partitions and materialisations.
         root: the capture root.
         sections: layout sections to consider (stereo sections by default).
+        section_assets: the image-derived assets to keep up to date per section (default
+            :data:`SECTION_ASSETS`). A capture whose images changed runs all of them; one whose
+            images did not change runs those never materialised for it (and what follows them).
 
     Returns:
         The plan; registering ``new_keys`` as partitions is the caller's job (the sensor does it
@@ -102,15 +121,23 @@ def plan_capture_runs(
     wanted = set(sections)
     refs = [r for r in refs if r.section in wanted]
     registered = set(instance.get_dynamic_partitions(CAPTURES.name))
+    per_section = SECTION_ASSETS if section_assets is None else section_assets
     recorded = {key: recorded_data_versions(instance, key) for key in VERSION_SOURCES}
+    wanted_keys = {k for s in wanted for k in per_section.get(s, IMAGE_ASSETS)} - set(VERSION_SOURCES)
+    done = {key: set(recorded_data_versions(instance, key)) for key in wanted_keys}
     plan = CapturePlan(problems=problems)
     for ref in refs:
         versions = capture_versions(root, ref)
         if ref.key not in registered:
             plan.new_keys.append(ref.key)
         todo: list[dg.AssetKey] = []
+        chain = per_section.get(ref.section, IMAGE_ASSETS)
         if recorded[IMAGE_ASSETS[0]].get(ref.key) != versions.images:
-            todo.extend(IMAGE_ASSETS)
+            todo.extend(chain)
+        else:
+            missing = [i for i, k in enumerate(chain) if k in done and ref.key not in done[k]]
+            if missing:
+                todo.extend(chain[missing[0] :])
         if recorded[POSE_ASSETS[0]].get(ref.key) != versions.pose:
             todo.extend(POSE_ASSETS)
         if todo:
@@ -148,7 +175,7 @@ def build_capture_sensor(job) -> dg.SensorDefinition:
         root = Path(camera.root)
         if not root.is_dir():
             return dg.SkipReason(f"capture root {root} does not exist (set SMALLCROP_CAPTURES)")
-        plan = plan_capture_runs(context.instance, root)
+        plan = plan_capture_runs(context.instance, root, section_assets=SECTION_ASSETS)
         reported = _problem_cursor(context)
         for problem in plan.problems:
             if str(problem) not in reported:

@@ -54,13 +54,19 @@ def caliper_measurements(
 
 
 def vision_measurements(tables: TableStoreResource) -> pd.DataFrame:
-    """In-cluster fruitlet sizes with their track ids: ``track_id, tag_id, day, diameter_mm``."""
+    """In-cluster fruitlet sizes with their track ids: ``track_id, tag_id, day, diameter_mm``.
+
+    Cluster membership is the track's (``fruitlet_tracks.in_cluster``: the majority of its
+    detections) when the tracks carry it, so that a fruitlet classified out of its cluster on
+    one day keeps that day's size; else each detection's own class.
+    """
+    in_cluster = "t.in_cluster" if "in_cluster" in tables.columns("fruitlet_tracks") else "s.in_cluster"
     return tables.query(
-        """
+        f"""
         SELECT t.track_id, t.tag_id, s.day, s.diameter_mm
         FROM fruitlet_tracks t
         JOIN fruitlet_sizes s USING (day, capture, detection_id)
-        WHERE s.in_cluster AND s.diameter_mm IS NOT NULL
+        WHERE {in_cluster} AND s.diameter_mm IS NOT NULL
         """
     )
 
@@ -77,7 +83,7 @@ def measurements_by_source(tables: TableStoreResource) -> dict[str, pd.DataFrame
 @dg.asset(
     group_name=GROUP,
     code_version="1",
-    deps=[caliper_measurements],
+    deps=[caliper_measurements, dg.AssetKey("fruitlet_tracks")],
     pool="duckdb_writer",
     kinds={"duckdb"},
 )

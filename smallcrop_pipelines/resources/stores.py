@@ -133,6 +133,10 @@ class TableStoreResource(dg.ConfigurableResource):
         """Tables in the store."""
         return self.store.tables()
 
+    def columns(self, table: str) -> dict[str, str]:
+        """``{column: DuckDB type}`` of a table as stored (see :meth:`TableStore.columns`)."""
+        return self.store.columns(table)
+
 
 def stores_for_out(out: str | os.PathLike[str]) -> dict[str, dg.ConfigurableResource]:
     """The two store resources of an output root, keyed as the assets expect them.

@@ -130,41 +130,4 @@ def quad_tag_m(size_m: float) -> tuple[np.ndarray, np.ndarray]:
     return vertices, triangles
 
 
-#: The AprilTag library puts pixel centres at (0.5, 0.5); OpenCV, this project and the renderer
-#: at integers. Subtract this from pupil_apriltags' ``corners`` (or add it to ``cx, cy`` given
-#: to the detector) to compare with :func:`~smallcrop_pipelines.sim.render.project_points`.
-DETECTOR_PIXEL_OFFSET = 0.5
-
-
-@lru_cache(maxsize=1)
-def _safe_detector_class() -> type:
-    import pupil_apriltags
-
-    class SafeDetector(pupil_apriltags.Detector):
-        """pupil_apriltags' detector with a teardown that does not crash.
-
-        ``pupil_apriltags`` 1.0.4's ``Detector.__del__`` frees the tag families before
-        ``apriltag_detector_destroy``, which then reads them (use after free: an occasional
-        segmentation fault when a detector is garbage collected). Detaching the families first
-        makes the later destroy calls safe.
-        """
-
-        def __del__(self) -> None:
-            if getattr(self, "tag_detector_ptr", None) is not None:
-                self.libc.apriltag_detector_clear_families.restype = None
-                self.libc.apriltag_detector_clear_families(self.tag_detector_ptr)
-            super().__del__()
-
-    return SafeDetector
-
-
-def make_detector(
-    *, families: str = "tag36h11", nthreads: int = 1, quad_decimate: float = 2.0, **kwargs: object
-) -> object:
-    """A ``pupil_apriltags.Detector`` that can be deleted safely (see ``SafeDetector``).
-
-    Args:
-        families, nthreads, quad_decimate, **kwargs: as for ``pupil_apriltags.Detector``
-            (``quad_decimate=1.0`` finds small, distant tags that the default 2.0 misses).
-    """
-    return _safe_detector_class()(families=families, nthreads=nthreads, quad_decimate=quad_decimate, **kwargs)
+from smallcrop_pipelines.fruitlets.tags import DETECTOR_PIXEL_OFFSET, make_detector  # noqa: E402,F401  (re-exported)

@@ -139,6 +139,10 @@ def _stem(
     b.add("stem", _colored(v @ R.T + start, f, rgb), **truth)
 
 
+#: Largest polar/equatorial radius ratio of a simulated fruitlet (they are slightly elongated).
+_MAX_ELONGATION = 1.2
+
+
 def _cluster(
     b: _Builder,
     rng: np.random.Generator,
@@ -148,24 +152,32 @@ def _cluster(
     cluster: int,
     target: bool,
     placed: list[tuple[np.ndarray, float]],
+    diameter_mm: tuple[float, float] = (5.0, 25.0),
+    spread: tuple[float, float] = _SPREAD,
 ) -> None:
-    """Fruitlets on pedicels hanging from ``spur``; appends (centre, radius) to ``placed``."""
+    """Fruitlets on pedicels hanging from ``spur``; appends (centre, radius) to ``placed``.
+
+    Each fruit's diameter is ``stage_mm`` times a factor drawn from ``spread``, clipped to the
+    ``diameter_mm`` range the caller asked for (there is no size limit of its own).
+    """
     base = np.array([rng.uniform(0.28, 0.55), rng.uniform(0.45, 0.75), rng.uniform(0.08, 0.25)])
     stem_rgb = np.array([rng.uniform(0.3, 0.45), rng.uniform(0.4, 0.55), rng.uniform(0.12, 0.22)])
     made = 0
     for _ in range(60 * n):
         if made == n:
             break
-        d_mm = float(np.clip(stage_mm * rng.uniform(_SPREAD[0], _SPREAD[1]), 5.0, 25.0))
+        d_mm = float(np.clip(stage_mm * rng.uniform(spread[0], spread[1]), *diameter_mm))
         r = d_mm / 2000.0
         direction = _cone_direction(-_UP, np.deg2rad(75), rng)
         pedicel = rng.uniform(0.008, 0.022)
         centre = spur + direction * (pedicel + r)
-        if any(np.linalg.norm(centre - c) < r + rc + 0.0008 for c, rc in placed):
+        bound = _MAX_ELONGATION * r  # bounding-sphere radius of the ellipsoid drawn below
+        if any(np.linalg.norm(centre - c) < bound + rc + 0.0008 for c, rc in placed):
             continue
-        placed.append((centre, r))
+        placed.append((centre, bound))
         # equatorial radii (a >= b): the caliper diameter is 2a; polar axis along the pedicel
-        a, bb, c = r, r * rng.uniform(0.9, 1.0), r * rng.uniform(0.85, 1.1)
+        # fruitlets in the thinning window are about round across and a little longer than wide
+        a, bb, c = r, r * rng.uniform(0.92, 1.0), r * rng.uniform(0.95, _MAX_ELONGATION)
         v, f = shapes.ellipsoid((a, bb, c), n_lat=20, n_lon=40)
         R = _frame_from_z(-direction, rng)  # local +z (stalk end) towards the spur
         world = v @ R.T + centre
@@ -268,6 +280,7 @@ def random_plant_scene(
     p_board: float = 0.5,
     wind_std_m: float = 0.0,
     max_tries: int = 50,
+    diameter_spread: tuple[float, float] = _SPREAD,
 ) -> Scene:
     """Draw one random plant scene (see the module docstring).
 
@@ -277,13 +290,17 @@ def random_plant_scene(
         distance_m: range of the first view's distance to the point it aims at.
         n_fruitlets: inclusive range of fruitlets in the target cluster.
         diameter_mm: range of the fruitlet diameters (each cluster has a growth stage; its
-            fruitlets are 0.8–1.15 times it, inside this range).
+            fruitlets are ``diameter_spread`` times it, clipped to this range; any range works,
+            there is no built-in size limit).
         tag_size_m: black-border width of the tag.
         tag_id: the tag's id (default: random in 0..586).
         p_distractor: probability of a second, non-target cluster.
         p_board: probability of a background board (else nothing behind the plant).
         wind_std_m: the scene's wind (per-view offset std).
         max_tries: redraws allowed to get a fully visible tag.
+        diameter_spread: factors (low, high) between a cluster's stage and its fruit's
+            diameters; ``diameter_mm[1] / diameter_mm[0]`` must be at least
+            ``diameter_spread[1] / diameter_spread[0]`` for the stages to cover the range.
 
     Returns:
         A :class:`~smallcrop_pipelines.sim.scene.Scene`; truth (cluster, target, diameter_mm,
@@ -293,6 +310,14 @@ def random_plant_scene(
         RuntimeError: no layout with a visible tag in ``max_tries`` draws (not seen in practice).
     """
     camera = camera or default_camera()
+    lo, hi = diameter_mm[0] / diameter_spread[0], diameter_mm[1] / diameter_spread[1]
+    if not (
+        0 < diameter_mm[0] <= diameter_mm[1] and 0 < diameter_spread[0] <= diameter_spread[1] and lo <= hi
+    ):
+        raise ValueError(
+            f"diameter_mm {diameter_mm} must be a range at least as wide (as a ratio) as "
+            f"diameter_spread {diameter_spread}"
+        )
     for _ in range(max_tries):
         scene = _draw_scene(
             rng,
@@ -305,6 +330,7 @@ def random_plant_scene(
             p_distractor,
             p_board,
             wind_std_m,
+            diameter_spread,
         )
         if _tag_visible(scene, scene.camera_start):
             return scene
@@ -322,14 +348,15 @@ def _draw_scene(
     p_distractor: float,
     p_board: float,
     wind_std_m: float,
+    spread: tuple[float, float] = _SPREAD,
 ) -> Scene:
     b = _Builder()
     placed: list[tuple[np.ndarray, float]] = []
     spur = np.array([rng.uniform(0.6, 0.8), rng.uniform(-0.15, 0.15), rng.uniform(1.0, 1.4)])
     # the cluster's growth stage, so that stage × spread covers diameter_mm without clipping
-    stage = rng.uniform(diameter_mm[0] / _SPREAD[0], diameter_mm[1] / _SPREAD[1])
+    stage = rng.uniform(diameter_mm[0] / spread[0], diameter_mm[1] / spread[1])
     n = int(rng.integers(n_fruitlets[0], n_fruitlets[1] + 1))
-    _cluster(b, rng, spur, n, stage, 0, True, placed)
+    _cluster(b, rng, spur, n, stage, 0, True, placed, diameter_mm, spread)
     fruit = [o for o in b.objects if o.kind == "fruitlet"]
     cluster_centre = np.mean([o.centre_m for o in fruit], axis=0)
     cluster_radius = max(np.linalg.norm(o.centre_m - cluster_centre) + o.diameter_mm / 2000 for o in fruit)
@@ -357,7 +384,9 @@ def _draw_scene(
     if rng.random() < p_distractor:
         away = -1.0 if branch_dir @ side > 0 else 1.0  # along the branch, away from the tag's side
         spur2 = branch_point + branch_dir * away * rng.uniform(0.07, 0.12) - _UP * (branch_r + 0.004)
-        _cluster(b, rng, spur2, int(rng.integers(2, 6)), stage * rng.uniform(0.8, 1.2), 1, False, placed)
+        n2 = int(rng.integers(2, 6))
+        stage2 = stage * rng.uniform(0.8, 1.2)
+        _cluster(b, rng, spur2, n2, stage2, 1, False, placed, diameter_mm, spread)
 
     # the tag: beside the target cluster, facing the camera (±25° tilt, ±30° roll)
     tag_half = tag_size_m * 10 / 8 / 2

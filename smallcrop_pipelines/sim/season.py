@@ -2,21 +2,37 @@
 
 :func:`simulate_fruitlet_season` builds on :func:`~smallcrop_pipelines.sim.generate.random_plant_scene`:
 one persistent plant per cluster (a target cluster of 2–6 fruitlets from one spur, always a
-neighbouring non-target cluster, leaves, a branch, a tag36h11 AprilTag with an id distinct per
-cluster, flash lighting, fruit colours close to the leaves'), then per fruit a stable id, a
-day-1 equatorial diameter of ~4.5–6.5 mm and a growth rate (normal 0.3–0.55 mm/day; 20–35 % of
-each cluster's fruit are slow growers at 0–0.1 mm/day, and some slow growers abscise: absent
-from their abscission day on).
+neighbouring non-target cluster, leaves, a branch, a tag36h11 AprilTag of 2–4 cm with an id
+distinct per cluster, flash lighting), then per fruit a stable id, a day-1 equatorial diameter
+of ~4.5–6.5 mm and a growth rate (normal 0.3–0.55 mm/day; 20–35 % of each cluster's fruit are
+slow growers at 0–0.1 mm/day, and some slow growers abscise: absent from their abscission day
+on).
+
+Colours (:func:`_recolour`): apple fruitlets at thinning time are light green, a little yellower
+and paler than the leaves, matte, sometimes with a reddish blush. Per cluster a leaf colour is
+drawn (dark to light greens) and a fruit colour relative to it (yellower, paler, lighter, at
+least :data:`MIN_FRUIT_LEAF_DELTA_E` away); every leaf and fruit varies around them. Across
+seeds the fruit and leaf colour ranges overlap, so no fixed colour threshold separates them;
+a human tells them apart by shape, sphere shading and a slightly different hue/brightness.
+The backdrop is nothing (a flash photo at night), a grey card or a dim foliage-green wall, of
+any brightness; the ambient light varies per capture (:data:`AMBIENT`).
 
 Per day each fruitlet mesh is the scene's ellipsoid scaled about its stalk end (so a grown
 fruit never leaves the space the scene reserved for it; the equatorial diameter scales with
 it and is the truth), the whole plant and tag move by a few mm, each fruit by a little more,
-two extra leaves near the spur are allowed to hide fruit, and a hand-held camera pose is
+0–4 extra leaves near the spur are allowed to hide fruit, and a hand-held camera pose is
 drawn at 0.2–0.35 m looking at the cluster with the tag fully in view. Writes
 ``ROOT/rig.yaml``, ``ROOT/fruitlets/<day>/<capture>/{left.png,right.png,meta.yaml}`` (capture
 names ``c000``… are shuffled per day and carry no cluster identity; no ``pose.txt``: the
 camera is hand-held) and the truth ``TRUTH/fruitlets.csv`` (CONTRACTS.md §5) plus
 ``TRUTH/fruitlet_growth.csv`` (per fruit: day-1 diameter, rate, abscission day).
+
+Season length: growth is linear and has no size limit (a 40-day season ends at up to ~28 mm).
+The base scene reserves, for every fruit, the largest diameter a fast grower reaches on the
+last day (:data:`RESERVE_SPREAD`), so long seasons spread a cluster's fruit further apart, and a
+cluster whose drawn fruit do not all fit at that size holds fewer of them: a scene-geometry
+limit, measured on 30 clusters: 2–6 fruit per target cluster for a 1-week season, 2–5 for
+40 days, 2–3 for 90 days (neighbouring clusters can then be down to one fruit).
 
 ``visible_fraction`` = visible pixels of the fruit in the left instance mask / pixels of the
 same fruit mesh ray cast alone with the same pixel-centre rays (only over its projected
@@ -28,7 +44,7 @@ from __future__ import annotations
 import csv
 import datetime as dt
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -80,6 +96,35 @@ P_ABSCISE = 0.6
 PLANT_MOVE_STD_M = 0.0015
 FRUIT_MOVE_STD_M = 0.0005
 DISTANCE_M = (0.2, 0.35)
+#: Room reserved per fruit: its diameter in the base scene is d_max … RESERVE_SPREAD · d_max
+#: (d_max: the largest diameter any fruit reaches on the season's last day).
+RESERVE_SPREAD = 1.1
+#: Black-border width of each cluster's tag, metres (drawn per cluster).
+TAG_SIZE_M = (0.02, 0.04)
+#: Leaves per cluster placed near the spur where they may hide fruit (inclusive range).
+OCCLUDING_LEAVES = (0, 4)
+#: Share of the flash's head-on irradiance at the working distance that the ambient light adds
+#: (dusk to overcast day), drawn per capture.
+AMBIENT = (0.03, 0.2)
+#: A cluster's leaf colour (HSV: hue in degrees, saturation, value): apple leaves from dark
+#: to light green.
+LEAF_HSV = ((85.0, 135.0), (0.5, 0.85), (0.3, 0.6))
+#: A cluster's fruit colour relative to its leaves: hue shift towards yellow (degrees),
+#: saturation and value factors. Fruitlets at thinning time are light green, a little yellower
+#: and paler than the leaves; across seeds the two colour ranges overlap (no fixed threshold
+#: separates them), within a cluster the fruit stay a little different.
+FRUIT_FROM_LEAF = ((-28.0, -6.0), (0.55, 0.9), (1.1, 1.6))
+#: Least CIE76 colour difference between a cluster's fruit and leaf colours (before the
+#: per-object jitter): a human tells them apart by a slightly different hue or brightness.
+MIN_FRUIT_LEAF_DELTA_E = 10.0
+#: Per-object jitter (std) of hue (degrees), saturation and value around the cluster's colour.
+LEAF_JITTER = (6.0, 0.06, 0.07)
+FRUIT_JITTER = (4.0, 0.05, 0.05)
+#: A young leaf: yellower and lighter (hue shift, value added), with this probability.
+P_YOUNG_LEAF = 0.25
+#: Per cluster, the probability that a fruit has a reddish blush is drawn from this range.
+P_BLUSH = (0.0, 0.5)
+_BLUSH_RGB = np.array([0.62, 0.24, 0.14])
 _UP = np.array([0.0, 0.0, 1.0])
 
 
@@ -142,6 +187,79 @@ def _extra_leaves(scene: Scene, rng: np.random.Generator, n: int) -> tuple[Scene
             break
         _leaf(b, rng, spur, eye, [(tag.T_world_tag[:3, 3], tag.total_size_m * 0.75)])
     return tuple(b.objects[len(scene.objects) :])
+
+
+def _hsv_rgb(h_deg: float, s: float, v: float) -> np.ndarray:
+    import colorsys
+
+    return np.array(
+        colorsys.hsv_to_rgb((h_deg % 360.0) / 360.0, float(np.clip(s, 0, 1)), float(np.clip(v, 0, 1)))
+    )
+
+
+def _delta_e(rgb_a: np.ndarray, rgb_b: np.ndarray) -> float:
+    """CIE76 colour difference of two RGB colours in [0, 1] (sRGB-like, as OpenCV converts)."""
+    import cv2
+
+    lab = cv2.cvtColor(np.array([[rgb_a, rgb_b]], dtype=np.float32), cv2.COLOR_RGB2Lab)[0]
+    return float(np.linalg.norm(lab[0] - lab[1]))
+
+
+def _jitter(hsv: tuple[float, float, float], std: tuple[float, float, float], rng) -> tuple[float, ...]:
+    return tuple(float(x + rng.normal(0.0, sd)) for x, sd in zip(hsv, std, strict=True))
+
+
+def _recolour(scene: Scene, rng: np.random.Generator) -> Scene:
+    """The scene with fruit, leaf and backdrop colours of an apple cluster at thinning time.
+
+    Per cluster a leaf colour is drawn from :data:`LEAF_HSV` and a fruit colour relative to it
+    (:data:`FRUIT_FROM_LEAF`: yellower, paler, lighter); every leaf and fruit then varies
+    around them (:data:`LEAF_JITTER`, :data:`FRUIT_JITTER`; some leaves are young, yellower
+    ones), some fruit get a reddish blush on one side, and the neighbouring cluster's fruit are
+    a little off the target's. The backdrop board (when the scene has one) becomes either a grey
+    card or a dim foliage-green wall, of any brightness. Geometry is unchanged.
+    """
+    leaf_hsv = tuple(float(rng.uniform(*r)) for r in LEAF_HSV)
+    for _ in range(100):  # a fruit colour at least MIN_FRUIT_LEAF_DELTA_E from the leaves'
+        dh, fs, fv = (float(rng.uniform(*r)) for r in FRUIT_FROM_LEAF)
+        fruit = (leaf_hsv[0] + dh, leaf_hsv[1] * fs, min(0.95, leaf_hsv[2] * fv))
+        if _delta_e(_hsv_rgb(*fruit), _hsv_rgb(*leaf_hsv)) >= MIN_FRUIT_LEAF_DELTA_E:
+            break
+    fruit_hsv = {0: fruit}
+    fruit_hsv[1] = _jitter(fruit_hsv[0], (3.0, 0.03, 0.03), rng)
+    p_blush = float(rng.uniform(*P_BLUSH))
+    backdrop = "grey" if rng.random() < 0.5 else "foliage"
+    objects = []
+    for obj in scene.objects:
+        mesh = obj.mesh
+        if obj.kind == "leaf":
+            h, sat, val = _jitter(leaf_hsv, LEAF_JITTER, rng)
+            if rng.random() < P_YOUNG_LEAF:
+                h, val = h - rng.uniform(8.0, 20.0), val + rng.uniform(0.05, 0.15)
+            colors = np.broadcast_to(_hsv_rgb(h, sat, val), mesh.vertices_m.shape)
+        elif obj.kind == "fruitlet":
+            rgb = _hsv_rgb(*_jitter(fruit_hsv[obj.cluster or 0], FRUIT_JITTER, rng))
+            colors = np.broadcast_to(rgb, mesh.vertices_m.shape).copy()
+            blush = rng.random() < p_blush
+            strength, direction = rng.uniform(0.2, 0.6), rng.normal(size=3)
+            if blush:
+                rel = mesh.vertices_m - obj.centre_m
+                rel /= np.maximum(np.linalg.norm(rel, axis=1, keepdims=True), 1e-12)
+                w = (np.clip(rel @ (direction / np.linalg.norm(direction)), 0, 1) ** 2)[:, None] * strength
+                colors = colors * (1 - w) + _BLUSH_RGB * w
+        elif obj.kind == "other":
+            if backdrop == "grey":
+                grey = rng.uniform(0.04, 0.7)
+                rgb = grey * np.array([rng.uniform(0.85, 1.1), rng.uniform(0.9, 1.1), rng.uniform(0.8, 1.05)])
+            else:
+                rgb = _hsv_rgb(*_jitter(leaf_hsv, LEAF_JITTER, rng)) * rng.uniform(0.2, 0.9)
+            colors = np.broadcast_to(rgb, mesh.vertices_m.shape)
+        else:
+            objects.append(obj)
+            continue
+        new = Mesh(mesh.vertices_m, mesh.triangles, np.round(np.clip(colors, 0, 1) * 255).astype(np.uint8))
+        objects.append(replace(obj, mesh=new))
+    return Scene(scene.camera, scene.camera_start, tuple(objects), scene.tags, scene.T_world_base)
 
 
 def _day_scene(
@@ -309,7 +427,10 @@ def _plants(
     day_list = _as_days(days)
     day1 = day_list[0]
     span = (day_list[-1] - day1).days
-    # the scene reserves room for the largest fruit of the season; fruit are scaled down from it
+    # the scene reserves room for the largest fruit of the season (every fruit is drawn at the
+    # largest diameter a fast grower reaches by the last day, up to RESERVE_SPREAD more) and
+    # scales each fruit down from it per day; there is no size limit, but long seasons reserve
+    # more room per fruit, so a cluster may hold fewer fruit than drawn when they do not fit
     d_max = DAY1_DIAMETER_MM[1] + NORMAL_RATE_MM_PER_DAY[1] * span
     tag_ids = np.random.default_rng([seed, 5]).choice(N_IDS, size=n_clusters, replace=False)
 
@@ -317,17 +438,22 @@ def _plants(
     next_id = 0
     for c in range(n_clusters):
         rng = np.random.default_rng([seed, c])
+        vary = np.random.default_rng([seed, c, 8])
         base = random_plant_scene(
             rng,
             camera=camera,
             distance_m=DISTANCE_M,
             n_fruitlets=(2, 6),
-            diameter_mm=(d_max, 1.45 * d_max),
+            diameter_mm=(d_max, RESERVE_SPREAD * d_max),
+            diameter_spread=(1.0, 1.0),
+            tag_size_m=float(vary.uniform(*TAG_SIZE_M)),
             tag_id=int(tag_ids[c]),
             p_distractor=1.0,
         )
-        extra = _extra_leaves(base, np.random.default_rng([seed, c, 6]), 2)
+        n_extra = int(vary.integers(OCCLUDING_LEAVES[0], OCCLUDING_LEAVES[1] + 1))
+        extra = _extra_leaves(base, np.random.default_rng([seed, c, 6]), n_extra)
         base = Scene(base.camera, base.camera_start, base.objects + extra, base.tags, base.T_world_base)
+        base = _recolour(base, np.random.default_rng([seed, c, 7]))
         growth = _growth(base, np.random.default_rng([seed, c, 1]), day_list, next_id)
         next_id += len(growth)
         plants.append((base, growth, base.camera_start[:3, 2].copy()))
@@ -359,7 +485,8 @@ def _captures(plants, day_list: list[dt.date], seed: int):
             scene, present = _day_scene(base, growth, day, day1, rng)
             T = _hand_held_pose(scene, base_view, rng)
             render_seed = int(np.random.SeedSequence([seed, c, 3, di]).generate_state(1)[0])
-            view = Renderer(scene).render(T, np.random.default_rng(render_seed))
+            ambient = float(np.random.default_rng([seed, c, 9, di]).uniform(*AMBIENT))
+            view = Renderer(scene, ambient=ambient).render(T, np.random.default_rng(render_seed))
             name = f"c{k:03d}"
             ids = {g.fruit_id: oid for oid, g in present.items()}
             yield SeasonCapture(day_text, name, scene, view, ids, _rows(scene, view, present, day_text, name))

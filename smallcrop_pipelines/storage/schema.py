@@ -128,6 +128,18 @@ TABLES: dict[str, dict[str, str]] = {
         "median_depth_m": "DOUBLE",
         "disparity_s": "DOUBLE",
     },
+    "fruitlet_captures": {
+        "capture_key": "TEXT",
+        "day": "DATE",
+        "capture": "TEXT",
+        "relpath": "TEXT",
+        "tag_id": "INTEGER",
+        "status": "TEXT",
+        "error": "TEXT",
+        "n_detections": "INTEGER",
+        "n_in_cluster": "INTEGER",
+        "n_sized": "INTEGER",
+    },
     "caliper_measurements": {
         "source": "TEXT",
         "track_id": "TEXT",

@@ -16,13 +16,21 @@ PER_CAPTURE = {
     "stereo_frames": {"disparities"},
     "point_clouds": {"disparities"},
     "frame_poses": set(),
+    "cluster_tags": {"rectified_frames"},
+    "fruitlet_masks": {"cluster_tags", "disparities"},
+    "fruitlet_sizes": {"fruitlet_masks"},
 }
-SEASON = {
+SEASON = {  # season-wide assets that write DuckDB tables
+    "fruitlet_tracks": {"fruitlet_sizes"},
     "caliper_measurements": set(),
-    "fruitlet_growth": {"caliper_measurements"},
+    "fruitlet_growth": {"caliper_measurements", "fruitlet_tracks"},
     "growth_summary": {"fruitlet_growth"},
 }
-EXPECTED_GRAPH = {**PER_CAPTURE, **SEASON}
+OTHER = {  # season-wide assets that write files
+    "season_report": {"fruitlet_growth", "growth_summary"},
+    "segmentation_model": set(),
+}
+EXPECTED_GRAPH = {**PER_CAPTURE, **SEASON, **OTHER}
 
 
 def test_module_definitions_load_and_validate():
@@ -40,13 +48,16 @@ def test_asset_graph_snapshot(tmp_path):
         assert {p.to_user_string() for p in node.parent_keys} == parents, key
         assert node.partitions_def == (CAPTURES if key in PER_CAPTURE else None)
         assert node.code_version is not None
-    writers = {"stereo_frames", *SEASON}  # every asset that writes DuckDB tables
+    writers = {"stereo_frames", "fruitlet_sizes", *SEASON}  # every asset that writes DuckDB tables
     for key in EXPECTED_GRAPH:
         assert graph.get(dg.AssetKey(key)).pools == ({"duckdb_writer"} if key in writers else set()), key
     assert d.resolve_job_def("stereo") is not None
     assert d.resolve_job_def("growth") is not None
+    for job in ("captures", "season", "report"):
+        assert d.resolve_job_def(job) is not None
+    assert d.resolve_schedule_def("season_report_daily") is not None
     assert d.resolve_sensor_def("capture_sensor") is not None
-    assert set(d.resources) >= {"camera", "disparity", "arrays", "tables"}
+    assert set(d.resources) >= {"camera", "disparity", "segmentation", "association", "arrays", "tables"}
 
 
 def evaluate(sensor, instance, root, cursor=None):
@@ -86,12 +97,23 @@ def test_sensor_registers_each_new_capture_exactly_once(capture_root, tmp_path):
 
 
 def test_sensor_skips_when_everything_is_done(capture_root, tmp_path):
+    from smallcrop_pipelines.assets.captures import SECTION_ASSETS
     from smallcrop_pipelines.runner import run_captures
 
     out = tmp_path / "out"
+    # the stereo stage alone leaves the fruitlet assets of fruitlet captures to do
     run_captures(capture_root, out, progress=lambda m: None)
     instance = open_instance(out)
     sensor = build_definitions(capture_root, out).resolve_sensor_def("capture_sensor")
+    result, added = evaluate(sensor, instance, capture_root)
+    assert added == [] and len(result.run_requests) == 2
+    assert {k.path[-1] for k in result.run_requests[0].asset_selection} == {
+        "cluster_tags",
+        "fruitlet_masks",
+        "fruitlet_sizes",
+    }
+    # once every section's assets are done, the sensor has nothing to do
+    run_captures(capture_root, out, section_assets=SECTION_ASSETS, progress=lambda m: None)
     result, added = evaluate(sensor, instance, capture_root)
     assert added == [] and result.run_requests == []
     assert "no new or changed captures" in result.skip_reason.skip_message

@@ -14,6 +14,7 @@ import pytest
 
 from smallcrop_pipelines.capture.frames import load_frame, read_image
 from smallcrop_pipelines.capture.rig import load_rig
+from smallcrop_pipelines.sim import season as season_mod
 from smallcrop_pipelines.sim.apriltag import make_detector
 from smallcrop_pipelines.sim.generate import default_camera
 from smallcrop_pipelines.sim.render import Renderer
@@ -238,3 +239,83 @@ def test_bad_arguments(tmp_path):
     with pytest.raises(ValueError):
         simulate_fruitlet_season(tmp_path / "r", tmp_path / "t", **{**KW, "n_clusters": 0})
     assert default_camera(480, 360).width == 480
+
+
+def _albedo_features(objs) -> np.ndarray:
+    """(N, 7) per object: HSV of its mean vertex colour (OpenCV: hue in degrees), excess green, RGB."""
+    rgb = np.array([o.mesh.colors.mean(axis=0) for o in objs], dtype=np.float32) / 255.0
+    hsv = cv2.cvtColor(rgb[None], cv2.COLOR_RGB2HSV)[0]
+    exg = 2 * rgb[:, 1] - rgb[:, 0] - rgb[:, 2]
+    return np.column_stack([hsv, exg, rgb])
+
+
+def _lab(rgb: np.ndarray) -> np.ndarray:
+    return cv2.cvtColor(np.asarray(rgb, dtype=np.float32).reshape(1, -1, 3), cv2.COLOR_RGB2Lab)[0]
+
+
+def test_fruit_colours_close_to_leaves_but_distinguishable():
+    """Fruit are leaf-like greens: across seeds no colour threshold (hue, saturation, value,
+    excess green, R, G or B of the albedo) puts every fruit on one side and every leaf on the
+    other; within a cluster the fruit differ from the leaves on average (ΔE76 >= 5) and from
+    each other, and clusters differ."""
+    fruit, leaves, cluster_means = [], [], []
+    for seed in range(3):
+        _, plants, _ = season_mod._plants(8, DAYS, seed, default_camera(320, 240))
+        for base, _, _ in plants:
+            f = [o for o in base.objects if o.kind == "fruitlet"]
+            lv = [o for o in base.objects if o.kind == "leaf"]
+            fruit.append(_albedo_features(f))
+            leaves.append(_albedo_features(lv))
+            f_rgb = np.array([o.mesh.colors.mean(axis=0) for o in f]) / 255.0
+            l_rgb = np.array([o.mesh.colors.mean(axis=0) for o in lv]) / 255.0
+            d_e = np.linalg.norm(_lab(f_rgb.mean(axis=0)) - _lab(l_rgb.mean(axis=0)))
+            assert d_e >= 5.0, "fruit must stay a little different from the cluster's leaves"
+            assert np.ptp(f_rgb, axis=0).max() > 0.01, "fruit colours vary within a cluster"
+            cluster_means.append(f_rgb.mean(axis=0))
+    F, L = np.vstack(fruit), np.vstack(leaves)
+    assert 60 <= np.median(F[:, 0]) <= 130 and 60 <= np.median(L[:, 0]) <= 140  # greens
+    for k, name in enumerate(("hue", "saturation", "value", "exg", "r", "g", "b")):
+        overlap = min(F[:, k].max(), L[:, k].max()) - max(F[:, k].min(), L[:, k].min())
+        assert overlap > 0, f"a single {name} threshold separates fruit from leaves on every seed"
+    assert np.ptp(np.array(cluster_means), axis=0).max() > 0.15, "clusters differ in colour"
+
+
+def test_rendered_fruit_are_green(captures):
+    """In the rendered images the fruit pixels are greens near the leaves' hue (not yellow/orange)."""
+    n = 0
+    for cap in captures:
+        hsv = cv2.cvtColor(cap.view.left, cv2.COLOR_RGB2HSV_FULL).astype(np.float64) * (360 / 256)
+        fruit, leaf = cap.view.kind_mask == 1, cap.view.kind_mask == 2
+        if fruit.sum() < 20 or leaf.sum() < 20:
+            continue
+        h_f, h_l = np.median(hsv[..., 0][fruit]), np.median(hsv[..., 0][leaf])
+        assert 55 <= h_f <= 140 and abs(h_f - h_l) < 45
+        n += 1
+    assert n >= 2
+
+
+def test_scene_variety():
+    """Tag size, occluding leaves and backdrop vary between clusters; camera distances span the range."""
+    _, plants, _ = season_mod._plants(10, DAYS, 3, default_camera(320, 240))
+    sizes = [base.tags[0].size_m for base, _, _ in plants]
+    assert all(0.02 <= s <= 0.04 for s in sizes) and np.ptp(sizes) > 0.008
+    n_leaves = [sum(o.kind == "leaf" for o in base.objects) for base, _, _ in plants]
+    assert len(set(n_leaves)) >= 3
+    boards = [o.mesh.colors.mean() for base, _, _ in plants for o in base.objects if o.kind == "other"]
+    assert boards and (len(boards) < 2 or np.ptp(boards) > 20)
+
+
+def test_long_season_grows_past_25_mm():
+    """A 40-day season: sizes follow the growth model past 25 mm (no clip), fruit never overlap."""
+    days = [dt.date(2026, 5, 1), dt.date(2026, 6, 10)]
+    caps = list(iter_fruitlet_season(n_clusters=2, days=days, seed=4, width=320, height=240))
+    last = [c for c in caps if c.day == days[-1].isoformat()]
+    sizes = [float(r[7]) for c in last for r in c.rows]
+    assert max(sizes) > 25.0
+    for cap in last:
+        fruit = cap.scene.fruitlets
+        for i, a in enumerate(fruit):
+            # the mesh's equatorial diameter is the truth diameter (see test_in_cluster_and_scene_truth)
+            for b in fruit[:i]:
+                gap = np.linalg.norm(a.centre_m - b.centre_m) - (a.diameter_mm + b.diameter_mm) / 2000
+                assert gap > 0, "grown fruit must stay in the room the scene reserved for them"

@@ -19,7 +19,12 @@ from smallcrop_pipelines.storage.schema import (
 
 def test_registry_holds_the_contract_and_project_tables():
     assert set(CONTRACT_TABLES) <= set(TABLES)
-    assert sorted(set(TABLES) - set(CONTRACT_TABLES)) == ["caliper_measurements", "captures", "stereo_frames"]
+    assert sorted(set(TABLES) - set(CONTRACT_TABLES)) == [
+        "caliper_measurements",
+        "captures",
+        "fruitlet_captures",
+        "stereo_frames",
+    ]
     for table, columns in TABLES.items():
         check_identifier(table, "table")
         assert columns, table

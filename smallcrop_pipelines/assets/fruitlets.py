@@ -1,0 +1,401 @@
+"""The fruitlet pipeline (thesis ch. 5): per capture tags -> masks -> sizes; across days tracks.
+
+Per capture (``captures`` partitions of the ``fruitlets/`` section)::
+
+    rectified_frames ─> cluster_tags ─┐
+    disparities ──────────────────────┴─> fruitlet_masks ─> fruitlet_sizes (DuckDB, pool duckdb_writer)
+
+Across the season (not partitioned)::
+
+    fruitlet_sizes (all captures) ─> fruitlet_tracks (DuckDB) ─> fruitlet_growth ─> growth_summary
+
+Every capture gets one row in the project table ``fruitlet_captures`` saying what happened
+(``status`` ``ok`` / ``no_tag`` / ``ambiguous_tag`` / ``no_fruitlets``, with the reason), so no
+capture is dropped silently; a capture without a usable tag is not sized (its cluster is
+unknown, and nothing is guessed). A detection whose centre has no valid disparity keeps its
+row in ``fruitlet_sizes`` with ``diameter_mm`` NULL and the reason in ``outcome``.
+"""
+
+import datetime as dt
+from pathlib import Path
+
+import cv2
+import dagster as dg
+import numpy as np
+import pandas as pd
+
+from smallcrop_pipelines.assets.captures import CAPTURES
+from smallcrop_pipelines.assets.metadata import markdown_table, preview, timed
+from smallcrop_pipelines.assets.stereo import _rig_of, disparities, rectified_frames
+from smallcrop_pipelines.errors import InputError
+from smallcrop_pipelines.fruitlets.association import CaptureObservation, build_tracks
+from smallcrop_pipelines.fruitlets.detections import FruitletDetection, pack, unpack
+from smallcrop_pipelines.fruitlets.sizing import size_detection
+from smallcrop_pipelines.fruitlets.tags import TagDetection, cluster_tag, detect_tags, tag_pose_from_stereo
+from smallcrop_pipelines.resources.association import FruitletAssociator
+from smallcrop_pipelines.resources.segmentation import FruitletSegmenter
+from smallcrop_pipelines.resources.stores import ArrayStoreResource, TableStoreResource
+
+GROUP = "fruitlets"
+
+
+def _tags_from_arrays(arrays: dict[str, np.ndarray]) -> list[TagDetection]:
+    return [
+        TagDetection(int(i), c.astype(np.float64), c.mean(axis=0), int(h), float(m))
+        for i, c, h, m in zip(
+            arrays["tag_ids"], arrays["corners_px"], arrays["hamming"], arrays["decision_margin"], strict=True
+        )
+    ]
+
+
+@dg.asset(
+    partitions_def=CAPTURES, group_name=GROUP, code_version="1", deps=[rectified_frames], kinds={"zarr"}
+)
+def cluster_tags(context: dg.AssetExecutionContext, arrays: ArrayStoreResource) -> dg.MaterializeResult:
+    """AprilTags (tag36h11) in the left image and the capture's cluster id (CONTRACTS.md §3).
+
+    Zarr group ``cluster_tags/<key>``: ``tag_ids`` (N,), ``corners_px`` (N, 4, 2), ``hamming``,
+    ``decision_margin``; attrs ``tag_id`` (None unless exactly one id is seen), ``status``
+    (``ok``, ``no_tag``, ``ambiguous_tag``) and ``error``.
+    """
+    key = context.partition_key
+    _, frame_attrs = _rig_of(arrays, key)
+    left = arrays.read_array("rectified_frames", key, "left")
+    timings: dict[str, float] = {}
+    with timed(timings, "detect_s"):
+        tags = detect_tags(left)
+    image_path = f"{frame_attrs['relpath']}/left.png"
+    status, error, tag_id = "ok", None, None
+    try:
+        tag_id = cluster_tag(tags, image_path).tag_id
+    except InputError as err:
+        status = "no_tag" if not tags else "ambiguous_tag"
+        error = str(err)
+        context.log.warning(error)
+    arrays.write(
+        "cluster_tags",
+        key,
+        {
+            "tag_ids": np.array([t.tag_id for t in tags], dtype=np.int32),
+            "corners_px": np.array([t.corners_px for t in tags], dtype=np.float64).reshape(-1, 4, 2),
+            "hamming": np.array([t.hamming for t in tags], dtype=np.int32),
+            "decision_margin": np.array([t.decision_margin for t in tags], dtype=np.float64),
+        },
+        attrs={"tag_id": tag_id, "status": status, "error": error, **timings},
+    )
+    return dg.MaterializeResult(
+        metadata={
+            "capture": frame_attrs["relpath"],
+            "tag_id": dg.MetadataValue.int(tag_id) if tag_id is not None else dg.MetadataValue.text("none"),
+            "status": status,
+            "tags_seen": len(tags),
+            **timings,
+        }
+    )
+
+
+def _overlay(image: np.ndarray, detections: list[FruitletDetection], tag: TagDetection | None) -> np.ndarray:
+    out = image.copy()
+    for det in detections:
+        m = det.full_mask(image.shape[:2]).astype(np.uint8)
+        contours, _ = cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        colour = (255, 220, 0) if det.in_cluster else (0, 200, 255)
+        cv2.drawContours(out, contours, -1, colour, 2)
+    if tag is not None:
+        cv2.polylines(out, [np.round(tag.corners_px).astype(np.int32)], True, (255, 0, 255), 3)
+    return out
+
+
+@dg.asset(
+    partitions_def=CAPTURES,
+    group_name=GROUP,
+    code_version="1",
+    deps=[cluster_tags, disparities],
+    kinds={"zarr"},
+)
+def fruitlet_masks(
+    context: dg.AssetExecutionContext,
+    segmentation: FruitletSegmenter,
+    arrays: ArrayStoreResource,
+) -> dg.MaterializeResult:
+    """Fruitlet detections of the capture: one mask per fruitlet, a score and the cluster class.
+
+    Computed by the configured segmentation backend (classical by default) from the left image,
+    the disparity and the cluster tag; nothing runs for a capture without a usable tag. Zarr
+    group ``fruitlet_masks/<key>``: the packed detections
+    (:func:`~smallcrop_pipelines.fruitlets.detections.pack`) and ``T_camera_tag`` (4, 4; NaN
+    when the stereo gave no tag pose); attrs ``tag_id``, ``status``, ``error``, backend.
+    """
+    key = context.partition_key
+    rig, frame_attrs = _rig_of(arrays, key)
+    tag_attrs = arrays.attrs("cluster_tags", key)
+    status, error, tag_id = tag_attrs["status"], tag_attrs["error"], tag_attrs["tag_id"]
+    detections: list[FruitletDetection] = []
+    T_camera_tag = np.full((4, 4), np.nan)
+    timings: dict[str, float] = {}
+    tag = None
+    left = arrays.read_array("rectified_frames", key, "left")
+    if status == "ok":
+        tags = [t for t in _tags_from_arrays(arrays.read("cluster_tags", key)) if t.tag_id == tag_id]
+        tag = tags[0]
+        disp = arrays.read_array("disparities", key, "disparity_px")
+        with timed(timings, "segment_s"):
+            detections = segmentation.segment(left, disp, rig, tag)
+        pose = tag_pose_from_stereo(tag, disp, rig)
+        if pose is not None:
+            T_camera_tag = pose
+        if not detections:
+            status, error = "no_fruitlets", f"{frame_attrs['relpath']}: no fruitlets detected"
+            context.log.warning(error)
+    backend = segmentation.describe()
+    arrays.write(
+        "fruitlet_masks",
+        key,
+        {**pack(detections), "T_camera_tag": T_camera_tag},
+        attrs={"tag_id": tag_id, "status": status, "error": error, "backend": backend, **timings},
+    )
+    n_in = sum(d.in_cluster for d in detections)
+    context.log.info(f"{frame_attrs['relpath']}: {len(detections)} fruitlet(s), {n_in} in cluster {tag_id}")
+    return dg.MaterializeResult(
+        metadata={
+            "capture": frame_attrs["relpath"],
+            "status": status,
+            "detections": len(detections),
+            "in_cluster": n_in,
+            "backend": dg.MetadataValue.json(backend),
+            **timings,
+            "masks": preview(_overlay(left, detections, tag), title="masks"),
+        }
+    )
+
+
+def _day_and_name(frame_attrs: dict) -> tuple[dt.date | None, str]:
+    day = dt.date.fromisoformat(frame_attrs["day"]) if frame_attrs.get("day") else None
+    return day, Path(frame_attrs["relpath"]).name
+
+
+def _tag_frame(points_cam: np.ndarray, T_camera_tag: np.ndarray) -> np.ndarray:
+    if not np.all(np.isfinite(T_camera_tag)):
+        return np.full_like(points_cam, np.nan)
+    R, t = T_camera_tag[:3, :3], T_camera_tag[:3, 3]
+    return (points_cam - t) @ R
+
+
+@dg.asset(
+    partitions_def=CAPTURES,
+    group_name=GROUP,
+    code_version="1",
+    deps=[fruitlet_masks],
+    pool="duckdb_writer",
+    kinds={"duckdb"},
+)
+def fruitlet_sizes(
+    context: dg.AssetExecutionContext, arrays: ArrayStoreResource, tables: TableStoreResource
+) -> dg.MaterializeResult:
+    """Ellipse sizes of the capture's fruitlets -> table ``fruitlet_sizes`` (CONTRACTS.md §6).
+
+    ``diameter_mm = minor_px · Z / fx`` with ``Z`` the depth of the largest disparity in a square
+    window at the fruit centre (:mod:`smallcrop_pipelines.fruitlets.sizing`). Extra columns:
+    ``capture_key``, ``outcome`` (why ``diameter_mm`` is NULL), ``n_fit_points`` and the fruit
+    centre in the cluster tag's frame ``x_tag_m, y_tag_m, z_tag_m`` (for association). The
+    capture's row in ``fruitlet_captures`` says what happened to it.
+    """
+    key = context.partition_key
+    rig, frame_attrs = _rig_of(arrays, key)
+    mask_attrs = arrays.attrs("fruitlet_masks", key)
+    packed = arrays.read("fruitlet_masks", key)
+    detections = unpack(packed)
+    disp = arrays.read_array("disparities", key, "disparity_px")
+    day, name = _day_and_name(frame_attrs)
+    rows = []
+    for i, det in enumerate(detections):
+        s = size_detection(det, disp, rig)
+        z = rig.depth_m(s.disparity_px) if np.isfinite(s.disparity_px) else np.nan
+        cam = np.array([(s.u_px - rig.cx) * z / rig.fx, (s.v_px - rig.cy) * z / rig.fy, z])
+        tag_xyz = _tag_frame(cam[None], packed["T_camera_tag"])[0]
+        rows.append(
+            {
+                "day": day,
+                "capture": name,
+                "tag_id": mask_attrs["tag_id"],
+                "detection_id": i,
+                "in_cluster": det.in_cluster,
+                "score": det.score,
+                "u_px": s.u_px,
+                "v_px": s.v_px,
+                "major_px": s.major_px,
+                "minor_px": s.minor_px,
+                "disparity_px": s.disparity_px,
+                "diameter_mm": s.diameter_mm if np.isfinite(s.diameter_mm) else None,
+                "capture_key": key,
+                "outcome": s.outcome,
+                "n_fit_points": s.n_fit_points,
+                "x_tag_m": float(tag_xyz[0]),
+                "y_tag_m": float(tag_xyz[1]),
+                "z_tag_m": float(tag_xyz[2]),
+            }
+        )
+    sizes = pd.DataFrame(rows, columns=list(_SIZE_COLUMNS))
+    n = tables.replace_partition("fruitlet_sizes", sizes, key={"capture_key": key})  # no rows: deletes
+    sized = int(sizes["diameter_mm"].notna().sum()) if len(sizes) else 0
+    capture_row = pd.DataFrame(
+        [
+            {
+                "capture_key": key,
+                "day": day,
+                "capture": name,
+                "relpath": frame_attrs["relpath"],
+                "tag_id": mask_attrs["tag_id"],
+                "status": mask_attrs["status"],
+                "error": mask_attrs["error"],
+                "n_detections": len(detections),
+                "n_in_cluster": int(sum(d.in_cluster for d in detections)),
+                "n_sized": sized,
+            }
+        ]
+    )
+    tables.replace_partition("fruitlet_captures", capture_row, key={"capture_key": key})
+    unsized = [r for r in rows if r["outcome"]]
+    for r in unsized:
+        context.log.warning(f"{frame_attrs['relpath']}: detection {r['detection_id']}: {r['outcome']}")
+    metadata: dict[str, object] = {
+        "capture": frame_attrs["relpath"],
+        "status": mask_attrs["status"],
+        "rows": n,
+        "sized": sized,
+        "unsized": len(unsized),
+    }
+    if len(sizes):
+        metadata["sizes"] = markdown_table(
+            sizes[["detection_id", "in_cluster", "score", "minor_px", "disparity_px", "diameter_mm"]]
+        )
+    return dg.MaterializeResult(metadata=metadata)
+
+
+_SIZE_COLUMNS = (
+    "day",
+    "capture",
+    "tag_id",
+    "detection_id",
+    "in_cluster",
+    "score",
+    "u_px",
+    "v_px",
+    "major_px",
+    "minor_px",
+    "disparity_px",
+    "diameter_mm",
+    "capture_key",
+    "outcome",
+    "n_fit_points",
+    "x_tag_m",
+    "y_tag_m",
+    "z_tag_m",
+)
+
+
+def _observations(
+    sizes: pd.DataFrame, arrays: ArrayStoreResource, with_pixels: bool
+) -> dict[int, list[CaptureObservation]]:
+    by_tag: dict[int, list[CaptureObservation]] = {}
+    for capture_key, rows in sizes.groupby("capture_key", sort=True):
+        rows = rows.sort_values("detection_id")
+        tag_id = int(rows["tag_id"].iloc[0])
+        packed = arrays.read("fruitlet_masks", capture_key)
+        detections = unpack(packed)
+        if len(detections) != len(rows):
+            raise ValueError(
+                f"capture {capture_key}: fruitlet_sizes has {len(rows)} rows, fruitlet_masks "
+                f"{len(detections)} detections; re-run the capture"
+            )
+        extra = {}
+        if with_pixels:
+            rig, _ = _rig_of(arrays, capture_key)
+            tags = _tags_from_arrays(arrays.read("cluster_tags", capture_key))
+            extra = {
+                "image": arrays.read_array("rectified_frames", capture_key, "left"),
+                "disparity": arrays.read_array("disparities", capture_key, "disparity_px"),
+                "rig": rig,
+                "tag": next((t for t in tags if t.tag_id == tag_id), None),
+            }
+        T = packed["T_camera_tag"]
+        obs = CaptureObservation(
+            day=pd.Timestamp(rows["day"].iloc[0]).date(),
+            capture=str(rows["capture"].iloc[0]),
+            tag_id=tag_id,
+            detections=detections,
+            centres_tag_m=rows[["x_tag_m", "y_tag_m", "z_tag_m"]].to_numpy(dtype=np.float64),
+            T_camera_tag=T if np.all(np.isfinite(T)) else None,
+            **extra,
+        )
+        by_tag.setdefault(tag_id, []).append(obs)
+    return by_tag
+
+
+@dg.asset(group_name=GROUP, code_version="1", deps=[fruitlet_sizes], pool="duckdb_writer", kinds={"duckdb"})
+def fruitlet_tracks(
+    context: dg.AssetExecutionContext,
+    association: FruitletAssociator,
+    arrays: ArrayStoreResource,
+    tables: TableStoreResource,
+) -> dg.MaterializeResult:
+    """Every sized fruitlet detection assigned to a physical fruitlet across days (table ``fruitlet_tracks``).
+
+    Per cluster tag, captures are matched in day order by the configured associator
+    (:func:`~smallcrop_pipelines.fruitlets.association.build_tracks`); unmatched fruitlets start
+    new tracks. The whole table is replaced (``source = 'vision'``). Extra column ``in_cluster``:
+    the track's cluster membership, the majority class of its detections (ties: in the cluster).
+    """
+    sizes = (
+        tables.query("SELECT * FROM fruitlet_sizes WHERE tag_id IS NOT NULL")
+        if "fruitlet_sizes" in tables.tables()
+        else pd.DataFrame()
+    )
+    rows = []
+    timings: dict[str, float] = {}
+    if len(sizes):
+        with timed(timings, "associate_s"):
+            for tag_id, observations in sorted(
+                _observations(sizes, arrays, association.needs_pixels).items()
+            ):
+                tracks = build_tracks(observations, association.match)
+                for (day, capture, det), track in tracks.items():
+                    rows.append(
+                        {
+                            "day": day,
+                            "capture": capture,
+                            "detection_id": det,
+                            "tag_id": tag_id,
+                            "track_id": track,
+                            "source": "vision",
+                        }
+                    )
+    frame = pd.DataFrame(rows, columns=["day", "capture", "detection_id", "tag_id", "track_id", "source"])
+    if len(frame):
+        # cluster membership belongs to the fruit: the majority of its detections decides (ties: in)
+        cls = sizes[["day", "capture", "detection_id", "in_cluster"]].copy()
+        cls["day"] = pd.to_datetime(cls["day"]).dt.date
+        frame = frame.merge(cls, on=["day", "capture", "detection_id"], how="left")
+        share = frame.groupby("track_id")["in_cluster"].transform(lambda v: v.astype(float).mean())
+        frame["in_cluster"] = share >= 0.5
+    if len(frame):
+        tables.replace_partition("fruitlet_tracks", frame, key={"source": "vision"})
+    else:
+        tables.delete_partition("fruitlet_tracks", key={"source": "vision"})
+    n_tracks = frame["track_id"].nunique() if len(frame) else 0
+    context.log.info(
+        f"{len(frame)} detections in {n_tracks} tracks over {frame['tag_id'].nunique() if len(frame) else 0} tags"
+    )
+    return dg.MaterializeResult(
+        metadata={
+            "rows": len(frame),
+            "tracks": n_tracks,
+            "associator": dg.MetadataValue.json(association.describe()),
+            **timings,
+        }
+    )
+
+
+#: Per-capture fruitlet assets (run for captures of the ``fruitlets/`` section).
+FRUITLET_CAPTURE_ASSETS = [cluster_tags, fruitlet_masks, fruitlet_sizes]
+FRUITLET_ASSETS = [*FRUITLET_CAPTURE_ASSETS, fruitlet_tracks]

@@ -1,0 +1,609 @@
+"""Training and evaluation data for the association network, from simulated fruitlet seasons.
+
+A simulated capture (:class:`~smallcrop_pipelines.sim.season.SeasonCapture`) becomes what the
+fruitlet pipeline would hand an associator — a
+:class:`~smallcrop_pipelines.fruitlets.association.CaptureObservation` — plus the truth of each
+detection (its fruit id and whether it belongs to the target cluster):
+
+* detections are the truth instance masks of the visible fruitlets with the faults of a real
+  detector (:class:`DetectionNoise`: small fruit missed, masks a pixel too big or small, a few
+  cluster / non-cluster labels wrong, scores spread);
+* the disparity is the rendered depth through
+  :func:`~smallcrop_pipelines.stereo.reproject.disparity_from_depth` with sub-pixel noise, holes
+  at depth edges, random blotches and a few outliers, like a block matcher's;
+* the tag is found by :func:`~smallcrop_pipelines.fruitlets.tags.detect_tags` on the left image
+  and posed by :func:`~smallcrop_pipelines.fruitlets.tags.tag_pose_from_stereo`; fruit centres
+  are the median of their masks' 3-D points, in the tag frame (:func:`centres_in_tag_frame`).
+
+For training a capture is kept as a :class:`CaptureRecord`: the arrays cropped around its
+nodes (so a season's set stays small) and cached on disk, one ``.npz`` per season.
+Pairs are two captures of the same tag on different days (:func:`training_pairs`).
+
+:func:`sim_levels` sets the simulator's wind (per-fruit and per-plant motion), falls
+(abscission) and occlusion (extra leaves) for the benchmark's harder setting, by setting the
+season module's constants for the duration of a ``with`` block.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import os
+from collections.abc import Iterator, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from smallcrop_pipelines.capture.rig import StereoRig
+from smallcrop_pipelines.fruitlets.association import CaptureObservation
+from smallcrop_pipelines.fruitlets.detections import FruitletDetection
+from smallcrop_pipelines.fruitlets.tags import TagDetection, detect_tags, tag_pose_from_stereo
+
+#: Bumped whenever what a record holds or how it is made changes (invalidates caches).
+DATASET_VERSION = 1
+
+
+# --------------------------------------------------------------------------- simulator levels
+
+
+@dataclass(frozen=True)
+class SimLevels:
+    """Wind, falls and occlusion of a simulated season (``None``: the simulator's default).
+
+    Attributes:
+        fruit_move_std_m: per-fruit daily displacement std per axis (simulator: 0.5 mm).
+        plant_move_std_m: whole-plant daily displacement std (moves the tag too; 1.5 mm).
+        p_abscise: probability that a slow grower abscises (0.6).
+        slow_fraction: share of slow growers per cluster (0.2–0.35).
+        occluding_leaves: inclusive range of extra leaves near the spur (0–4).
+    """
+
+    fruit_move_std_m: float | None = None
+    plant_move_std_m: float | None = None
+    p_abscise: float | None = None
+    slow_fraction: tuple[float, float] | None = None
+    occluding_leaves: tuple[int, int] | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
+
+
+DEFAULT_LEVELS = SimLevels()
+#: The benchmark's harder setting: 5× the per-fruit wind, 3× the plant's, every slow grower
+#: falls and more of them, 3–6 occluding leaves.
+HARD_LEVELS = SimLevels(
+    fruit_move_std_m=0.0025,
+    plant_move_std_m=0.0045,
+    p_abscise=1.0,
+    slow_fraction=(0.35, 0.5),
+    occluding_leaves=(3, 6),
+)
+_LEVEL_CONSTANTS = {
+    "fruit_move_std_m": "FRUIT_MOVE_STD_M",
+    "plant_move_std_m": "PLANT_MOVE_STD_M",
+    "p_abscise": "P_ABSCISE",
+    "slow_fraction": "SLOW_FRACTION",
+    "occluding_leaves": "OCCLUDING_LEAVES",
+}
+
+
+@contextlib.contextmanager
+def sim_levels(levels: SimLevels) -> Iterator[None]:
+    """Run a block with the season simulator's constants set to ``levels`` (restored after).
+
+    Raises:
+        RuntimeError: the simulator no longer has one of the constants (it was renamed).
+    """
+    from smallcrop_pipelines.sim import season
+
+    saved: dict[str, Any] = {}
+    try:
+        for key, const in _LEVEL_CONSTANTS.items():
+            value = getattr(levels, key)
+            if value is None:
+                continue
+            if not hasattr(season, const):
+                raise RuntimeError(f"smallcrop_pipelines.sim.season has no {const}: cannot set {key}")
+            saved[const] = getattr(season, const)
+            setattr(season, const, value)
+        yield
+    finally:
+        for const, value in saved.items():
+            setattr(season, const, value)
+
+
+# --------------------------------------------------------------------------- detector / stereo faults
+
+
+@dataclass(frozen=True)
+class DetectionNoise:
+    """Faults of a real detector and block matcher added to the simulator's truth.
+
+    Pixel quantities are at 1440 px width and scale with the capture's width.
+
+    Attributes:
+        min_visible_px: fruit with fewer visible pixels are not detected.
+        p_miss: probability that a detectable fruit is missed anyway.
+        p_mask_morph: probability that a mask is eroded or dilated by one pixel.
+        p_class_flip: probability that the cluster / non-cluster class is wrong.
+        score_mean, score_std: detector confidence of the predicted class (clipped to [0.3, 1]).
+        disparity_noise_px: range of the disparity noise std (drawn per capture).
+        edge_hole_px: range of the half-width of the invalid band at depth edges.
+        blotch_fraction: range of the share of pixels in random invalid blotches.
+        outlier_fraction: share of pixels with a wrong disparity (mismatches: off by a normal
+            error of ``outlier_px`` std).
+        outlier_px: std of the mismatches' error.
+    """
+
+    min_visible_px: float = 60.0
+    p_miss: float = 0.03
+    p_mask_morph: float = 0.3
+    p_class_flip: float = 0.03
+    score_mean: float = 0.85
+    score_std: float = 0.1
+    disparity_noise_px: tuple[float, float] = (0.1, 0.4)
+    edge_hole_px: tuple[float, float] = (1.0, 4.0)
+    blotch_fraction: tuple[float, float] = (0.0, 0.15)
+    outlier_fraction: float = 0.002
+    outlier_px: float = 12.0
+
+
+def noisy_disparity(
+    depth_m: np.ndarray, rig: StereoRig, rng: np.random.Generator, noise: DetectionNoise
+) -> np.ndarray:
+    """(H, W) float32 disparity px from a rendered depth, with a block matcher's faults."""
+    from smallcrop_pipelines.stereo.reproject import disparity_from_depth
+
+    h, w = depth_m.shape
+    f = w / 1440.0
+    disp = disparity_from_depth(depth_m, rig).astype(np.float32)
+    disp += rng.normal(0.0, rng.uniform(*noise.disparity_noise_px) * f, disp.shape).astype(np.float32)
+    filled = np.nan_to_num(disp, nan=0.0)
+    jump = np.zeros((h, w), dtype=bool)
+    jump[:, 1:] |= np.abs(np.diff(filled, axis=1)) > 2.0 * f
+    jump[1:, :] |= np.abs(np.diff(filled, axis=0)) > 2.0 * f
+    radius = max(1, int(round(rng.uniform(*noise.edge_hole_px) * f)))
+    kernel = np.ones((2 * radius + 1, 2 * radius + 1), np.uint8)
+    holes = cv2.dilate(jump.astype(np.uint8), kernel) > 0
+    share = rng.uniform(*noise.blotch_fraction)
+    if share > 0:
+        coarse = rng.random((max(2, h // 24), max(2, w // 24))).astype(np.float32)
+        field_ = cv2.resize(coarse, (w, h), interpolation=cv2.INTER_CUBIC)
+        holes |= field_ < np.quantile(field_, share)
+    disp[holes] = np.nan
+    n_out = int(noise.outlier_fraction * h * w)
+    if n_out:
+        idx = rng.choice(h * w, size=n_out, replace=False)
+        flat = disp.reshape(-1)
+        flat[idx] += rng.normal(0.0, noise.outlier_px * f, n_out).astype(np.float32)
+    return disp
+
+
+def centres_in_tag_frame(
+    detections: Sequence[FruitletDetection],
+    disparity: np.ndarray,
+    rig: StereoRig,
+    T_camera_tag: np.ndarray | None,
+    *,
+    min_points: int = 5,
+) -> np.ndarray:
+    """(N, 3) fruit centres in the tag frame: the median 3-D point of each mask's valid disparities.
+
+    NaN rows where the tag pose is unknown or a mask has fewer than ``min_points`` valid pixels.
+    """
+    from smallcrop_pipelines.stereo.reproject import points_from_disparity
+
+    out = np.full((len(detections), 3), np.nan)
+    if T_camera_tag is None or not detections:
+        return out
+    points = points_from_disparity(np.asarray(disparity, dtype=np.float32), rig)
+    T_tag_camera = np.linalg.inv(T_camera_tag)
+    for k, det in enumerate(detections):
+        x0, y0 = det.origin
+        hh, ww = det.mask.shape
+        sub = points[y0 : y0 + hh, x0 : x0 + ww][det.mask[: points.shape[0] - y0, : points.shape[1] - x0]]
+        sub = sub[np.all(np.isfinite(sub), axis=1)]
+        if len(sub) < min_points:
+            continue
+        c = np.median(sub.astype(np.float64), axis=0)
+        out[k] = T_tag_camera[:3, :3] @ c + T_tag_camera[:3, 3]
+    return out
+
+
+@dataclass
+class LabelledCapture:
+    """A simulated capture as an associator sees it, with the truth of its detections.
+
+    Attributes:
+        obs: the observation (full image, disparity, rig).
+        fruit_id: (N,) int64 truth fruit id of each detection.
+        target: (N,) bool: the detection's fruit belongs to the target cluster.
+    """
+
+    obs: CaptureObservation
+    fruit_id: np.ndarray
+    target: np.ndarray
+
+
+def labelled_capture(
+    cap: Any, rng: np.random.Generator, noise: DetectionNoise = DetectionNoise()
+) -> LabelledCapture | None:
+    """The observation and truth of one :class:`~smallcrop_pipelines.sim.season.SeasonCapture`.
+
+    Returns None when the tag is not found in the left image (the pipeline would reject the capture).
+    """
+    import datetime as dt
+
+    view, scene = cap.view, cap.scene
+    rig = view.rig
+    tag_id = int(scene.tags[0].tag_id)
+    tags = [t for t in detect_tags(view.left) if t.tag_id == tag_id]
+    if not tags:
+        return None
+    tag = tags[0]
+    disparity = noisy_disparity(view.depth_m, rig, rng, noise)
+    T = tag_pose_from_stereo(tag, disparity, rig)
+
+    f2 = (rig.width / 1440.0) ** 2
+    objects = {o.id: o for o in scene.objects}
+    fruit_of = {oid: fid for fid, oid in cap.fruit_object_ids.items()}
+    dets: list[tuple[FruitletDetection, int, bool]] = []
+    kernel = np.ones((3, 3), np.uint8)
+    for label, oid in sorted(view.label_to_id.items()):
+        obj = objects.get(oid)
+        if obj is None or obj.kind != "fruitlet" or oid not in fruit_of:
+            continue
+        mask = view.instance_mask == label
+        area = int(mask.sum())
+        if area < noise.min_visible_px * f2 or rng.random() < noise.p_miss:
+            continue
+        if rng.random() < noise.p_mask_morph:
+            op = cv2.dilate if rng.random() < 0.5 else cv2.erode
+            morphed = op(mask.astype(np.uint8), kernel) > 0
+            if morphed.sum() >= 0.5 * area:
+                mask = morphed
+        target = bool(obj.target)
+        flip = rng.random() < noise.p_class_flip
+        in_cluster = target != flip
+        mean = noise.score_mean - (0.25 if flip else 0.0)
+        score = float(np.clip(rng.normal(mean, noise.score_std), 0.3, 1.0))
+        dets.append((FruitletDetection.from_full_mask(mask, score, in_cluster), fruit_of[oid], target))
+    dets.sort(key=lambda d: -d[0].score)
+    detections = [d for d, _, _ in dets]
+    centres = centres_in_tag_frame(detections, disparity, rig, T)
+    obs = CaptureObservation(
+        day=dt.date.fromisoformat(str(cap.day)),
+        capture=str(cap.capture),
+        tag_id=tag_id,
+        detections=detections,
+        centres_tag_m=centres,
+        tag=tag,
+        T_camera_tag=T,
+        image=view.left,
+        disparity=disparity,
+        rig=rig,
+    )
+    return LabelledCapture(
+        obs,
+        np.array([fid for _, fid, _ in dets], dtype=np.int64),
+        np.array([t for _, _, t in dets], dtype=bool),
+    )
+
+
+# --------------------------------------------------------------------------- compact records
+
+
+@dataclass
+class CaptureRecord:
+    """A labelled capture cropped around its nodes (for training sets kept in memory and on disk).
+
+    ``image``, ``disparity`` and ``labels`` (detection index + 1, 0 elsewhere) cover the crop
+    whose top-left pixel is ``offset`` in the capture; detections and the tag are in crop pixels.
+    """
+
+    day: str
+    capture: str
+    tag_id: int
+    season: str
+    image_width: int
+    offset: tuple[int, int]
+    image: np.ndarray
+    disparity: np.ndarray
+    labels: np.ndarray
+    scores: np.ndarray
+    in_cluster: np.ndarray
+    centres: np.ndarray
+    fruit_id: np.ndarray
+    target: np.ndarray
+    tag_corners: np.ndarray
+    tag_center: np.ndarray
+    _detections: list[FruitletDetection] | None = field(default=None, repr=False)
+
+    @property
+    def tag(self) -> TagDetection:
+        return TagDetection(self.tag_id, self.tag_corners, self.tag_center, 0, 100.0)
+
+    @property
+    def detections(self) -> list[FruitletDetection]:
+        if self._detections is None:
+            out = []
+            for k in range(len(self.scores)):
+                m = self.labels == k + 1
+                out.append(
+                    FruitletDetection.from_full_mask(m, float(self.scores[k]), bool(self.in_cluster[k]))
+                )
+            self._detections = out
+        return self._detections
+
+    def nodes(self, config: Any, augment: Any = None) -> Any:
+        """:func:`~.features.node_arrays` of the record."""
+        from smallcrop_pipelines.association.features import node_arrays
+
+        return node_arrays(
+            self.image,
+            self.disparity,
+            self.detections,
+            self.tag,
+            self.centres,
+            visual_size=config.visual_size,
+            positional_size=config.positional_size,
+            visual_context=config.visual_context,
+            augment=augment,
+            image_width=self.image_width,
+        )
+
+    @property
+    def key(self) -> tuple[str, str]:
+        return (self.day, self.capture)
+
+
+def record_from_labelled(lab: LabelledCapture, season: str, *, margin: float = 2.5) -> CaptureRecord:
+    """Crop a labelled capture around its tag and detections (boxes grown by ``margin``, +16 px)."""
+    obs = lab.obs
+    h, w = obs.image.shape[:2]
+    boxes = [d.box_xyxy for d in obs.detections]
+    c = obs.tag.corners_px
+    boxes.append(np.array([c[:, 0].min(), c[:, 1].min(), c[:, 0].max() + 1, c[:, 1].max() + 1]))
+    grown = []
+    for b in boxes:
+        cx, cy = (b[0] + b[2]) / 2, (b[1] + b[3]) / 2
+        hw, hh = (b[2] - b[0]) * margin / 2 + 16, (b[3] - b[1]) * margin / 2 + 16
+        grown.append([cx - hw, cy - hh, cx + hw, cy + hh])
+    g = np.array(grown)
+    x0, y0 = int(max(0, np.floor(g[:, 0].min()))), int(max(0, np.floor(g[:, 1].min())))
+    x1, y1 = int(min(w, np.ceil(g[:, 2].max()))), int(min(h, np.ceil(g[:, 3].max())))
+    labels = np.zeros((y1 - y0, x1 - x0), dtype=np.uint8)
+    for k, det in enumerate(obs.detections):
+        labels[det.full_mask((h, w))[y0:y1, x0:x1]] = k + 1
+    shift = np.array([x0, y0], dtype=np.float64)
+    return CaptureRecord(
+        day=obs.day.isoformat(),
+        capture=obs.capture,
+        tag_id=obs.tag_id,
+        season=season,
+        image_width=w,
+        offset=(x0, y0),
+        image=np.ascontiguousarray(obs.image[y0:y1, x0:x1]),
+        disparity=np.ascontiguousarray(obs.disparity[y0:y1, x0:x1], dtype=np.float32),
+        labels=labels,
+        scores=np.array([d.score for d in obs.detections], dtype=np.float64),
+        in_cluster=np.array([d.in_cluster for d in obs.detections], dtype=bool),
+        centres=np.asarray(obs.centres_tag_m, dtype=np.float64).reshape(-1, 3),
+        fruit_id=lab.fruit_id,
+        target=lab.target,
+        tag_corners=obs.tag.corners_px - shift,
+        tag_center=obs.tag.center_px - shift,
+    )
+
+
+_RECORD_ARRAYS = (
+    "image",
+    "disparity",
+    "labels",
+    "scores",
+    "in_cluster",
+    "centres",
+    "fruit_id",
+    "target",
+    "tag_corners",
+    "tag_center",
+)
+
+
+def save_records(path: Path, records: Sequence[CaptureRecord], meta: dict[str, Any]) -> None:
+    """One ``.npz`` (compressed, no pickles) of a season's records, written atomically."""
+    arrays: dict[str, np.ndarray] = {}
+    heads = []
+    for k, r in enumerate(records):
+        heads.append(
+            {
+                "day": r.day,
+                "capture": r.capture,
+                "tag_id": r.tag_id,
+                "season": r.season,
+                "image_width": r.image_width,
+                "offset": list(r.offset),
+            }
+        )
+        for name in _RECORD_ARRAYS:
+            arrays[f"{k}/{name}"] = getattr(r, name)
+    arrays["header"] = np.frombuffer(json.dumps({"meta": meta, "records": heads}).encode(), dtype=np.uint8)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "wb") as fh:
+        np.savez_compressed(fh, **arrays)
+    os.replace(tmp, path)
+
+
+def load_records(path: Path) -> tuple[list[CaptureRecord], dict[str, Any]]:
+    with np.load(path, allow_pickle=False) as data:
+        header = json.loads(data["header"].tobytes().decode())
+        out = []
+        for k, h in enumerate(header["records"]):
+            arrs = {name: data[f"{k}/{name}"] for name in _RECORD_ARRAYS}
+            out.append(
+                CaptureRecord(
+                    day=h["day"],
+                    capture=h["capture"],
+                    tag_id=int(h["tag_id"]),
+                    season=h["season"],
+                    image_width=int(h["image_width"]),
+                    offset=tuple(h["offset"]),
+                    **arrs,
+                )
+            )
+    return out, header["meta"]
+
+
+# --------------------------------------------------------------------------- seasons -> records
+
+
+@dataclass(frozen=True)
+class SeasonSpec:
+    """One simulated season of the training set."""
+
+    seed: int
+    n_clusters: int
+    days: tuple[str, ...]
+    width: int
+    height: int
+    levels: SimLevels = DEFAULT_LEVELS
+    noise: DetectionNoise = DetectionNoise()
+
+    def key(self) -> str:
+        text = json.dumps(
+            {
+                "v": DATASET_VERSION,
+                "seed": self.seed,
+                "n": self.n_clusters,
+                "days": list(self.days),
+                "size": [self.width, self.height],
+                "levels": self.levels.to_dict(),
+                "noise": asdict(self.noise),
+            },
+            sort_keys=True,
+        )
+        return hashlib.sha256(text.encode()).hexdigest()[:12]
+
+
+def labelled_season(spec: SeasonSpec) -> Iterator[LabelledCapture]:
+    """The labelled captures of one simulated season (captures whose tag is not found are left out)."""
+    from smallcrop_pipelines.sim.season import iter_fruitlet_season
+
+    rng = np.random.default_rng([spec.seed, 77])
+    with sim_levels(spec.levels):
+        caps = iter_fruitlet_season(
+            n_clusters=spec.n_clusters, days=spec.days, seed=spec.seed, width=spec.width, height=spec.height
+        )
+        for cap in caps:
+            lab = labelled_capture(cap, rng, spec.noise)
+            if lab is not None:
+                yield lab
+
+
+def season_records(spec: SeasonSpec, cache_dir: str | os.PathLike[str] | None = None) -> list[CaptureRecord]:
+    """The records of one season, from ``cache_dir`` when cached there (else simulated and cached)."""
+    path = None if cache_dir is None else Path(cache_dir) / f"season_{spec.seed}_{spec.key()}.npz"
+    if path is not None and path.is_file():
+        return load_records(path)[0]
+    records = [record_from_labelled(lab, f"{spec.seed}") for lab in labelled_season(spec)]
+    if path is not None:
+        save_records(path, records, {"seed": spec.seed, "key": spec.key()})
+    return records
+
+
+def training_pairs(records: Sequence[CaptureRecord]) -> list[tuple[int, int]]:
+    """Index pairs (earlier, later) of records of the same season and tag on different days."""
+    groups: dict[tuple[str, int], list[int]] = {}
+    for k, r in enumerate(records):
+        groups.setdefault((r.season, r.tag_id), []).append(k)
+    pairs = []
+    for idx in groups.values():
+        idx = sorted(idx, key=lambda k: records[k].key)
+        for i, a in enumerate(idx):
+            for b in idx[i + 1 :]:
+                if records[a].day != records[b].day:
+                    pairs.append((a, b))
+    return pairs
+
+
+def truth_partners(
+    fruit_a: np.ndarray, target_a: np.ndarray, fruit_b: np.ndarray, target_b: np.ndarray
+) -> tuple[list[tuple[int, int]], list[int], list[int]]:
+    """Truth over target-cluster detections: matches (a, b), unmatched of A, unmatched of B.
+
+    Indices are positions in the given arrays; a target detection is matched to the detection of
+    the same fruit in the other capture (whatever that one's class), unmatched when its fruit is
+    not detected there.
+    """
+    pos_b = {int(f): j for j, f in enumerate(fruit_b)}
+    pos_a = {int(f): i for i, f in enumerate(fruit_a)}
+    matches, ua, ub = [], [], []
+    for i, f in enumerate(fruit_a):
+        if not target_a[i]:
+            continue
+        j = pos_b.get(int(f))
+        if j is None:
+            ua.append(i)
+        else:
+            matches.append((i, j))
+    for j, f in enumerate(fruit_b):
+        if target_b[j] and int(f) not in pos_a:
+            ub.append(j)
+    return matches, ua, ub
+
+
+# --------------------------------------------------------------------------- standard season sets
+
+#: Capture days of the training seasons: the thesis's Day 1, 4, 6 and 8.
+SEASON_DAYS = ("2024-05-18", "2024-05-21", "2024-05-23", "2024-05-25")
+#: Between the simulator's defaults and :data:`HARD_LEVELS`.
+MEDIUM_LEVELS = SimLevels(
+    fruit_move_std_m=0.0013,
+    plant_move_std_m=0.003,
+    p_abscise=0.8,
+    slow_fraction=(0.25, 0.45),
+    occluding_leaves=(1, 5),
+)
+LEVELS = {"default": DEFAULT_LEVELS, "medium": MEDIUM_LEVELS, "hard": HARD_LEVELS}
+
+
+def season_specs(
+    first_seed: int,
+    count: int,
+    *,
+    n_clusters: int = 4,
+    days: Sequence[str] = SEASON_DAYS,
+    width: int = 640,
+    height: int = 480,
+    level_cycle: Sequence[str] = ("default", "default", "medium", "hard"),
+    noise: DetectionNoise = DetectionNoise(),
+) -> list[SeasonSpec]:
+    """``count`` seasons with seeds ``first_seed, first_seed + 1, ...``; season ``k`` has the levels
+    ``level_cycle[k % len(level_cycle)]`` (names of :data:`LEVELS`)."""
+    out = []
+    for k in range(count):
+        name = level_cycle[k % len(level_cycle)]
+        if name not in LEVELS:
+            raise ValueError(f"unknown levels {name!r} (known: {', '.join(LEVELS)})")
+        out.append(SeasonSpec(first_seed + k, n_clusters, tuple(days), width, height, LEVELS[name], noise))
+    return out
+
+
+def build_records(
+    specs: Sequence[SeasonSpec],
+    cache_dir: str | os.PathLike[str] | None,
+    log: Any = None,
+) -> list[CaptureRecord]:
+    """The records of several seasons (each cached in ``cache_dir``), in order."""
+    out: list[CaptureRecord] = []
+    for k, spec in enumerate(specs):
+        recs = season_records(spec, cache_dir)
+        out.extend(recs)
+        if log is not None:
+            log(f"season {k + 1}/{len(specs)} (seed {spec.seed}): {len(recs)} captures")
+    return out

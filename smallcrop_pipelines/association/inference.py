@@ -1,0 +1,134 @@
+"""The pairwise matcher of the ``gnn`` associator: observations in, detection pairs out.
+
+:class:`GNNMatcher` wraps a trained :class:`~.gnn.AttentionalAssociationNet`: the local
+features of each capture (:func:`~.features.observation_nodes`) are computed once per
+observation and kept while the observation lives (a capture is matched against several earlier
+ones by :func:`~smallcrop_pipelines.fruitlets.association.build_tracks`); matches are mutual
+best pairs of fruitlets with ``P`` above the threshold of which at least one is in the cluster
+(or both: the thesis's rule, :attr:`GNNMatcher.both_in_cluster`).
+
+:func:`matcher_for` caches one matcher per (weights file, checksum, device) in the process.
+"""
+
+from __future__ import annotations
+
+import threading
+import weakref
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from smallcrop_pipelines.association import DEFAULT_MATCH_THRESHOLD
+from smallcrop_pipelines.association.features import NodeArrays, observation_nodes
+from smallcrop_pipelines.association.gnn import AttentionalAssociationNet, mutual_matches
+from smallcrop_pipelines.association.train import collate, file_sha256, load_weights, resolve_device
+from smallcrop_pipelines.fruitlets.association import CaptureObservation
+
+
+class GNNMatcher:
+    """A trained network as a :data:`~smallcrop_pipelines.fruitlets.association.Matcher`."""
+
+    def __init__(
+        self,
+        model: AttentionalAssociationNet,
+        *,
+        threshold: float = DEFAULT_MATCH_THRESHOLD,
+        both_in_cluster: bool = False,
+        device: str = "cpu",
+        info: dict | None = None,
+        sha256: str | None = None,
+    ) -> None:
+        self.device = resolve_device(device)
+        self.model = model.eval().to(self.device)
+        self.threshold = float(threshold)
+        self.both_in_cluster = bool(both_in_cluster)
+        self.info = info or {}
+        self.sha256 = sha256
+        self._nodes: weakref.WeakKeyDictionary[CaptureObservation, NodeArrays] = weakref.WeakKeyDictionary()
+        self._lock = threading.Lock()
+
+    @classmethod
+    def load(
+        cls, path: str | Path, *, device: str = "auto", threshold: float = DEFAULT_MATCH_THRESHOLD
+    ) -> GNNMatcher:
+        """From a weights file (checksum checked; ``torch.load(weights_only=True)``)."""
+        model, info = load_weights(path, device="cpu")
+        return cls(model, threshold=threshold, device=device, info=info, sha256=file_sha256(path))
+
+    def nodes(self, obs: CaptureObservation) -> NodeArrays:
+        """The observation's nodes (computed once per observation object)."""
+        with self._lock:
+            cached = self._nodes.get(obs)
+        if cached is None:
+            cached = observation_nodes(obs, config=self.model.config)
+            with self._lock:
+                self._nodes[obs] = cached
+        return cached
+
+    def log_assignment(
+        self, previous: CaptureObservation, current: CaptureObservation
+    ) -> tuple[np.ndarray, NodeArrays, NodeArrays]:
+        """``log P̄`` ((M + 1) × (N + 1), dustbins last) over the two captures' nodes, and the nodes."""
+        na, nb = self.nodes(previous), self.nodes(current)
+        with torch.inference_mode():
+            log_p = self.model(collate([na], self.device), collate([nb], self.device))[0]
+        m, n = len(na), len(nb)
+        out = np.empty((m + 1, n + 1), dtype=np.float64)
+        lp = log_p.double().cpu().numpy()
+        out[:m, :n], out[:m, n], out[m, :n], out[m, n] = lp[:m, :n], lp[:m, -1], lp[-1, :n], lp[-1, -1]
+        return out, na, nb
+
+    def match(
+        self,
+        previous: CaptureObservation,
+        current: CaptureObservation,
+        *,
+        threshold: float | None = None,
+        both_in_cluster: bool | None = None,
+    ) -> list[tuple[int, int]]:
+        """Pairs (detection id in ``previous``, detection id in ``current``).
+
+        Mutual best pairs of fruitlet nodes with ``P`` above the threshold, kept when at least one
+        of the two detections is in the cluster (``both_in_cluster``: when both are — the thesis's
+        rule; a fruitlet whose class is wrong on one day then cannot be tracked across it).
+        """
+        both = self.both_in_cluster if both_in_cluster is None else both_in_cluster
+        na, nb = self.nodes(previous), self.nodes(current)
+        if both and not (na.in_cluster.any() and nb.in_cluster.any()):
+            return []
+        if not (na.in_cluster.any() or nb.in_cluster.any()):
+            return []
+        log_p, na, nb = self.log_assignment(previous, current)
+        pairs = mutual_matches(
+            torch.from_numpy(log_p),
+            self.threshold if threshold is None else float(threshold),
+            torch.from_numpy(na.detection >= 0),
+            torch.from_numpy(nb.detection >= 0),
+        )
+        keep = np.logical_and if both else np.logical_or
+        return [
+            (int(na.detection[i]), int(nb.detection[j]))
+            for i, j, _ in pairs
+            if keep(na.in_cluster[i], nb.in_cluster[j])
+        ]
+
+    __call__ = match
+
+
+@lru_cache(maxsize=4)
+def _cached(path: str, stamp: tuple[int, int], device: str) -> GNNMatcher:
+    del stamp  # part of the key: a changed file loads (and is checked) again
+    return GNNMatcher.load(path, device=device)
+
+
+def matcher_for(path: str | Path, device: str = "auto") -> GNNMatcher:
+    """The process's matcher for a weights file (loaded and checksum-checked once per file
+    version — modification time and size — and device)."""
+    resolved = Path(path).resolve()
+    try:
+        st = resolved.stat()
+    except OSError:
+        return GNNMatcher.load(resolved, device=device)  # raises the WeightsError naming the file
+    return _cached(str(resolved), (st.st_mtime_ns, st.st_size), device)

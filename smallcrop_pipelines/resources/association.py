@@ -1,0 +1,106 @@
+"""Cross-day fruitlet associators: one abstract resource, chosen from :data:`ASSOCIATION_BACKENDS`.
+
+An associator matches the fruitlets of an earlier and a later capture of the same cluster tag
+(:class:`~smallcrop_pipelines.fruitlets.association.CaptureObservation`); the ``fruitlet_tracks``
+asset turns its pairwise matches into tracks with
+:func:`~smallcrop_pipelines.fruitlets.association.build_tracks`.
+
+* :class:`HungarianAssociator`: minimum-distance matching of tag-relative 3-D centres with a gate.
+* :class:`AttentionalAssociator` (``gnn``): the attentional graph neural network of thesis §5.2.4
+  (:mod:`smallcrop_pipelines.association`), with the project's shipped weights by default.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from typing import Any, ClassVar
+
+import dagster as dg
+from pydantic import Field
+
+from smallcrop_pipelines.association import DEFAULT_MATCH_THRESHOLD as DEFAULT_GNN_THRESHOLD
+from smallcrop_pipelines.association import DEFAULT_WEIGHTS as DEFAULT_GNN_WEIGHTS
+from smallcrop_pipelines.fruitlets.association import DEFAULT_GATE_M, CaptureObservation, hungarian_match
+
+
+class FruitletAssociator(dg.ConfigurableResource, ABC):
+    """Matches fruitlets of two captures of one cluster."""
+
+    #: True when :meth:`match` needs the observations' image, disparity and rig.
+    needs_pixels: ClassVar[bool] = False
+
+    @abstractmethod
+    def match(self, previous: CaptureObservation, current: CaptureObservation) -> list[tuple[int, int]]:
+        """One-to-one pairs (detection id in ``previous``, detection id in ``current``)."""
+
+    @abstractmethod
+    def describe(self) -> dict[str, Any]:
+        """JSON-able description for run metadata; ``"name"`` is the registry key."""
+
+
+class HungarianAssociator(FruitletAssociator):
+    """Hungarian matching of fruit centres in the tag frame, with a distance gate (the baseline)."""
+
+    gate_m: float = Field(
+        default=DEFAULT_GATE_M, description="Centres farther apart than this (metres, tag frame) never match."
+    )
+    in_cluster_only: bool = Field(
+        default=False,
+        description=(
+            "Match only detections classified in the tagged cluster. Off by default: the tag-frame "
+            "position tells fruit apart, and a fruit misclassified on one day would lose its track."
+        ),
+    )
+
+    def match(self, previous: CaptureObservation, current: CaptureObservation) -> list[tuple[int, int]]:
+        return hungarian_match(previous, current, gate_m=self.gate_m, in_cluster_only=self.in_cluster_only)
+
+    def describe(self) -> dict[str, Any]:
+        return {"name": "hungarian", "gate_m": self.gate_m, "in_cluster_only": self.in_cluster_only}
+
+
+class AttentionalAssociator(FruitletAssociator):
+    """The attentional graph neural network associator (thesis §5.2.4): looks at the pixels.
+
+    Loads its weights once per process (checksum checked, ``torch.load(weights_only=True)``);
+    torch is imported only when it first matches.
+    """
+
+    needs_pixels: ClassVar[bool] = True
+
+    weights: str = Field(
+        default=str(DEFAULT_GNN_WEIGHTS),
+        description="Weights file written by the association_model asset (a .sha256 file beside it).",
+    )
+    match_threshold: float = Field(
+        default=DEFAULT_GNN_THRESHOLD,
+        ge=0.0,
+        lt=1.0,
+        description="Mutual best pairs whose assignment probability is above this are matched.",
+    )
+    device: str = Field(default="auto", description='"auto" (CUDA when available), "cpu", "cuda", ...')
+
+    def _matcher(self) -> Any:
+        from smallcrop_pipelines.association.inference import matcher_for
+
+        return matcher_for(self.weights, self.device)
+
+    def match(self, previous: CaptureObservation, current: CaptureObservation) -> list[tuple[int, int]]:
+        return self._matcher().match(previous, current, threshold=self.match_threshold)
+
+    def describe(self) -> dict[str, Any]:
+        matcher = self._matcher()
+        return {
+            "name": "gnn",
+            "weights": self.weights,
+            "sha256": matcher.sha256,
+            "match_threshold": self.match_threshold,
+            "device": str(matcher.device),
+        }
+
+
+#: Associators by the name used in resource presets.
+ASSOCIATION_BACKENDS: dict[str, type[FruitletAssociator]] = {
+    "hungarian": HungarianAssociator,
+    "gnn": AttentionalAssociator,
+}

@@ -1,0 +1,107 @@
+"""The fruitlet pipeline end to end through Dagster on a tiny simulated season with bad captures."""
+
+import csv
+import shutil
+
+import numpy as np
+import pytest
+import yaml
+
+from smallcrop_pipelines.capture.frames import read_image, write_image
+from smallcrop_pipelines.runner import run_fruitlets
+from smallcrop_pipelines.sim.apriltag import tag_image
+from smallcrop_pipelines.sim.season import simulate_fruitlet_season
+from smallcrop_pipelines.storage.tables import TableStore
+from tests.conftest import write_plane_capture
+
+DAYS = ["2024-05-01", "2024-05-04"]
+
+
+@pytest.fixture(scope="module")
+def season(tmp_path_factory):
+    base = tmp_path_factory.mktemp("fruitlet_season")
+    root, truth = base / "captures", base / "truth"
+    simulate_fruitlet_season(root, truth, n_clusters=2, days=DAYS, seed=5, width=720, height=540)
+    # a capture without a tag (a textured plane), one with an unreadable image
+    rig = yaml.safe_load((root / "rig.yaml").read_text())
+    write_plane_capture(root / "fruitlets" / DAYS[0] / "notag", 0.27, seed=3, rig=rig, pose=False)
+    broken = root / "fruitlets" / DAYS[1] / "broken"
+    shutil.copytree(root / "fruitlets" / DAYS[1] / "c000", broken)
+    (broken / "left.png").write_bytes(b"not a png")
+    # a capture showing a second tag of another id: ambiguous cluster
+    two = root / "fruitlets" / DAYS[0] / "twotags"
+    shutil.copytree(root / "fruitlets" / DAYS[0] / "c000", two)
+    left = read_image(two / "left.png")
+    patch = np.repeat(tag_image(500, px_per_cell=8)[:, :, None], 3, axis=2)
+    left[10 : 10 + patch.shape[0], 10 : 10 + patch.shape[1]] = patch
+    write_image(two / "left.png", left)
+    out = base / "out"
+    summary, season_result = run_fruitlets(root, out, progress=lambda _: None)
+    with (truth / "fruitlets.csv").open() as fh:
+        truth_rows = list(csv.DictReader(fh))
+    return root, out, summary, season_result, truth_rows
+
+
+def test_every_capture_has_an_outcome_and_bad_ones_fail_alone(season):
+    root, out, summary, season_result, _ = season
+    assert season_result.success
+    assert [relpath for relpath, _ in summary.failed] == [f"fruitlets/{DAYS[1]}/broken"]
+    assert "left.png" in summary.failed[0][1]
+    store = TableStore(out / "smallcrop.duckdb")
+    caps = store.read("fruitlet_captures").set_index("capture")
+    assert caps.loc["notag", "status"] == "no_tag" and "no tag36h11" in caps.loc["notag", "error"]
+    assert caps.loc["twotags", "status"] == "ambiguous_tag" and "500" in caps.loc["twotags", "error"]
+    assert (caps.drop(index=["notag", "twotags"])["status"] == "ok").all()
+    assert len(caps) == 6  # 4 simulated captures + 2 without a cluster id; the broken one never got this far
+    sizes = store.read("fruitlet_sizes")
+    assert not {"notag", "twotags"} & set(sizes["capture"])  # no cluster id: nothing sized or guessed
+    # the unreadable capture has its outcome in the generic captures table
+    generic = store.read("captures").set_index("relpath")
+    assert generic.loc[f"fruitlets/{DAYS[1]}/broken", "status"] == "failed"
+    assert "left.png" in generic.loc[f"fruitlets/{DAYS[1]}/broken", "error"]
+    assert (generic.drop(index=f"fruitlets/{DAYS[1]}/broken")["status"] == "ok").all()
+
+
+def test_sizes_are_close_to_the_truth(season):
+    _, out, _, _, truth_rows = season
+    sizes = TableStore(out / "smallcrop.duckdb").read("fruitlet_sizes")
+    errors, found, targets = [], 0, 0
+    for t in truth_rows:
+        if t["in_cluster"] != "true" or float(t["visible_fraction"]) < 0.5:
+            continue
+        targets += 1
+        mine = sizes[(sizes["capture"] == t["capture"]) & (sizes["day"].astype(str).str[:10] == t["day"])]
+        if not len(mine):
+            continue
+        dist = np.hypot(mine["u_px"] - float(t["u_px"]), mine["v_px"] - float(t["v_px"]))
+        k = int(np.argmin(dist.to_numpy()))
+        radius_px = 0.5 * mine["minor_px"].iloc[k]
+        if dist.iloc[k] < max(3.0, radius_px):
+            found += 1
+            if np.isfinite(mine["diameter_mm"].iloc[k]):
+                errors.append(mine["diameter_mm"].iloc[k] - float(t["diameter_mm"]))
+    assert targets >= 4
+    assert found / targets >= 0.75
+    # half-resolution images (fruit ~15 px across): typical errors well under a millimetre; a rare
+    # gross error (two touching fruit taken as one) is allowed here, the benchmark measures MAE
+    errors = np.abs(errors)
+    assert len(errors) >= 3 and np.median(errors) < 0.8 and np.mean(errors < 1.0) >= 0.7
+
+
+def test_tracks_link_days_and_a_rerun_changes_nothing(season):
+    root, out, _, _, _ = season
+    store = TableStore(out / "smallcrop.duckdb")
+    tracks = store.read("fruitlet_tracks")
+    sizes = store.read("fruitlet_sizes")
+    assert len(tracks) == len(sizes)
+    per_track_days = tracks.groupby("track_id")["day"].nunique()
+    assert (per_track_days == 2).any()  # some fruit followed from day 1 to day 2
+    assert not tracks.duplicated(["day", "capture", "track_id"]).any()
+    growth = store.read("growth_summary", where={"source": "vision"})
+    assert len(growth) == 1 and growth["n_fruitlets"].iloc[0] >= 1
+    before = {t: len(store.read(t)) for t in ("fruitlet_sizes", "fruitlet_tracks", "fruitlet_captures")}
+    summary, again = run_fruitlets(root, out, progress=lambda _: None)
+    assert again.success
+    assert summary.succeeded == []  # nothing new; the broken capture fails again, alone
+    assert [r for r, _ in summary.failed] == [f"fruitlets/{DAYS[1]}/broken"]
+    assert {t: len(store.read(t)) for t in before} == before

@@ -1,0 +1,39 @@
+import numpy as np
+import pytest
+
+from smallcrop_pipelines.fruitlets.detections import FruitletDetection, pack, unpack
+
+
+def _disc(shape, cx, cy, r):
+    ys, xs = np.mgrid[: shape[0], : shape[1]]
+    return (xs - cx) ** 2 + (ys - cy) ** 2 <= r * r
+
+
+def test_pack_unpack_round_trip_keeps_masks_origins_and_fit_points():
+    a = FruitletDetection.from_full_mask(_disc((60, 80), 20, 30, 6), score=0.9, in_cluster=True)
+    b = FruitletDetection.from_full_mask(_disc((60, 80), 60, 15, 9), score=0.4, in_cluster=False)
+    b = FruitletDetection(b.mask, b.origin, b.score, b.in_cluster, fit_points=np.array([[1.0, 2.0]] * 7))
+    back = unpack(pack([a, b]))
+    assert len(back) == 2
+    for orig, got in zip([a, b], back, strict=True):
+        assert np.array_equal(got.full_mask((60, 80)), orig.full_mask((60, 80)))
+        assert got.origin == orig.origin and got.score == orig.score and got.in_cluster == orig.in_cluster
+    assert back[0].fit_points is None
+    assert np.array_equal(back[1].fit_points, b.fit_points)
+    assert unpack(pack([])) == []
+
+
+def test_box_and_full_mask_follow_the_origin():
+    det = FruitletDetection.from_full_mask(_disc((50, 50), 25, 20, 4), score=0.5, in_cluster=True)
+    assert det.origin == (21, 16)
+    assert det.box_xyxy.tolist() == [21, 16, 30, 25]
+    assert det.area_px == int(_disc((50, 50), 25, 20, 4).sum())
+
+
+def test_inconsistent_packing_and_bad_scores_are_refused():
+    packed = pack([FruitletDetection.from_full_mask(_disc((20, 20), 10, 10, 3), 0.5, True)])
+    packed["mask_bits"] = packed["mask_bits"][:-1]
+    with pytest.raises(ValueError, match="mask_bits"):
+        unpack(packed)
+    with pytest.raises(ValueError, match="score"):
+        FruitletDetection(np.ones((2, 2), bool), (0, 0), 1.5, True)

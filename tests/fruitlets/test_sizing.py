@@ -1,0 +1,49 @@
+import math
+
+import numpy as np
+
+from smallcrop_pipelines.capture.rig import StereoRig
+from smallcrop_pipelines.fruitlets.detections import FruitletDetection
+from smallcrop_pipelines.fruitlets.sizing import NO_DISPARITY, centre_disparity, size_detection
+
+RIG = StereoRig(
+    width=200, height=160, fx=1000.0, fy=1000.0, cx=100.0, cy=80.0, cx_right=100.0, baseline_m=0.06
+)
+
+
+def _disc_mask(cx, cy, r, shape=(160, 200)):
+    ys, xs = np.mgrid[: shape[0], : shape[1]]
+    return (xs - cx) ** 2 + (ys - cy) ** 2 <= r * r
+
+
+def test_contour_fit_gives_the_diameter_from_minor_axis_baseline_and_disparity():
+    # a 30 px disc at 0.3 m (d = 1000 * 0.06 / 0.3 = 200 px) is 30 * 0.3 / 1000 m = 9 mm wide
+    det = FruitletDetection.from_full_mask(_disc_mask(90.3, 70.6, 15.0), 0.9, True)
+    disparity = np.full((160, 200), 200.0, dtype=np.float32)
+    s = size_detection(det, disparity, RIG)
+    assert s.outcome is None
+    assert abs(s.minor_px - 30.0) < 0.6
+    assert abs(s.u_px - 90.3) < 0.3 and abs(s.v_px - 70.6) < 0.3
+    assert abs(s.diameter_mm - s.minor_px * 0.06 / 200.0 * 1000) < 1e-9
+    assert abs(s.diameter_mm - 9.0) < 0.2
+
+
+def test_fit_points_are_used_when_given_and_the_max_disparity_of_the_window_decides():
+    theta = np.linspace(0, 2 * math.pi, 40, endpoint=False)
+    pts = np.column_stack([100 + 20 * np.cos(theta), 80 + 12 * np.sin(theta)])  # 40 x 24 px ellipse
+    det = FruitletDetection(_disc_mask(100, 80, 5)[70:91, 90:111], (90, 70), 0.8, True, fit_points=pts)
+    disparity = np.full((160, 200), 150.0, dtype=np.float32)
+    disparity[80, 100] = 160.0  # the fruit's nearest point
+    s = size_detection(det, disparity, RIG)
+    assert abs(s.major_px - 40) < 1e-3 and abs(s.minor_px - 24) < 1e-3
+    assert s.disparity_px == 160.0
+    assert abs(s.diameter_mm - 24 * 0.06 / 160.0 * 1000) < 1e-6
+
+
+def test_no_valid_disparity_at_the_centre_gives_no_size_and_says_why():
+    det = FruitletDetection.from_full_mask(_disc_mask(50, 50, 10), 0.9, True)
+    disparity = np.full((160, 200), np.nan, dtype=np.float32)
+    disparity[:, 150:] = 100.0  # valid only far from the fruit
+    s = size_detection(det, disparity, RIG)
+    assert math.isnan(s.diameter_mm) and s.outcome == NO_DISPARITY
+    assert math.isnan(centre_disparity(disparity, 50, 50, 5))

@@ -1,0 +1,74 @@
+import numpy as np
+import pytest
+
+from smallcrop_pipelines.capture.rig import StereoRig
+from smallcrop_pipelines.errors import InputError
+from smallcrop_pipelines.fruitlets.tags import (
+    TagDetection,
+    cluster_tag,
+    detect_tags,
+    tag_mask,
+    tag_pose_from_stereo,
+)
+from smallcrop_pipelines.sim.apriltag import tag_image
+
+RIG = StereoRig(
+    width=320, height=240, fx=400.0, fy=400.0, cx=160.0, cy=120.0, cx_right=160.0, baseline_m=0.06
+)
+
+
+def _canvas(*tags):
+    img = np.full((240, 320), 90, dtype=np.uint8)
+    for tag_id, x0, y0 in tags:
+        t = tag_image(tag_id, px_per_cell=8)  # 10 cells incl. the white margin
+        img[y0 : y0 + t.shape[0], x0 : x0 + t.shape[1]] = t
+    return img
+
+
+def test_detects_the_id_and_the_corners_in_this_projects_pixel_convention():
+    tags = detect_tags(_canvas((42, 100, 60)))
+    assert [t.tag_id for t in tags] == [42]
+    # black border square: cells 1..9 of the 10-cell tag at 8 px/cell; pixel centres at integers,
+    # so its outer edges lie at 100 + 8 - 0.5 and 100 + 72 - 0.5
+    xs, ys = tags[0].corners_px[:, 0], tags[0].corners_px[:, 1]
+    assert abs(xs.min() - 107.5) < 1.0 and abs(xs.max() - 171.5) < 1.0
+    assert abs(ys.min() - 67.5) < 1.0 and abs(ys.max() - 131.5) < 1.0
+    assert abs(tags[0].side_px - 64) < 1.5
+
+
+def test_no_tag_and_two_ids_are_reported_not_guessed():
+    with pytest.raises(InputError, match="no tag36h11") as err:
+        cluster_tag(detect_tags(_canvas()), "day/c1/left.png")
+    assert err.value.path == "day/c1/left.png" and err.value.field == "tag"
+    with pytest.raises(InputError, match="ambiguous"):
+        cluster_tag(detect_tags(_canvas((3, 10, 10), (5, 200, 120))), "x.png")
+
+
+def test_tag_pose_from_stereo_recovers_a_tilted_plane():
+    # tag plane through (0, 0, 0.3) with normal tilted 20 degrees about y; corners from its geometry
+    a = np.deg2rad(20)
+    R = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+    t = np.array([0.0, 0.0, 0.3])
+    half = 0.02
+    local = np.array([[-half, half, 0], [half, half, 0], [half, -half, 0], [-half, -half, 0]])
+    corners_cam = local @ R.T + t
+    px = np.column_stack(
+        [
+            corners_cam[:, 0] / corners_cam[:, 2] * RIG.fx + RIG.cx,
+            corners_cam[:, 1] / corners_cam[:, 2] * RIG.fy + RIG.cy,
+        ]
+    )
+    tag = TagDetection(1, px, px.mean(axis=0), 0, 80.0)
+    # disparity of the plane n.X = n.t at every pixel
+    ys, xs = np.mgrid[:240, :320].astype(np.float64)
+    rays = np.stack([(xs - RIG.cx) / RIG.fx, (ys - RIG.cy) / RIG.fy, np.ones_like(xs)], axis=-1)
+    n = R[:, 2]
+    z = (n @ t) / (rays @ n)
+    disparity = (RIG.fx * RIG.baseline_m / z).astype(np.float32)
+    T = tag_pose_from_stereo(tag, disparity, RIG)
+    assert T is not None
+    assert np.allclose(T[:3, 3], corners_cam.mean(axis=0), atol=1e-4)
+    assert abs(abs(T[:3, 2] @ n) - 1) < 1e-6 and T[2, 2] > 0  # z along the normal, away from the camera
+    assert tag_mask(tag, (240, 320)).sum() > 0
+    # no disparity on the tag: no pose
+    assert tag_pose_from_stereo(tag, np.full_like(disparity, np.nan), RIG) is None
