@@ -36,7 +36,7 @@ def test_slot_of_a_killed_cli_run_is_freed_and_the_run_marked_failed(capture_roo
         target=lambda: result.setdefault("s", run_captures(capture_root, out, progress=lambda m: None))
     )
     worker.start()
-    worker.join(timeout=90)
+    worker.join(timeout=300)  # generous: a loaded CI machine is slow; a stale slot waits forever
     assert not worker.is_alive(), "the run waited on a stale pool slot"
     assert len(result["s"].succeeded) == 3
     assert instance.get_run_by_id("killed-run").status == DagsterRunStatus.FAILURE

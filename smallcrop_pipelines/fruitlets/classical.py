@@ -348,6 +348,9 @@ def segment_fruitlets(
         mask_img = np.zeros((h, w), dtype=np.uint8)
         cv2.fillPoly(mask_img, [np.round(boundary * 16).astype(np.int32)], 1, lineType=cv2.LINE_8, shift=4)
         mask = mask_img.astype(bool) & ~taken & ~tmask
+        if np.isfinite(fruit_d):  # nothing nearer than the fruit's nearest point is the fruit
+            with np.errstate(invalid="ignore"):
+                mask &= ~(disparity > fruit_d + p.occluder_margin_px)
         if mask.sum() < 0.3 * math.pi * (0.5 * minor) ** 2:
             continue
         taken |= mask

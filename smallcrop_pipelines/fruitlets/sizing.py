@@ -2,7 +2,8 @@
 
 ``diameter_mm = minor_axis_px · baseline_m / d · 1000`` with ``d`` the largest disparity in a
 square window at the fruit centre (the fruit's nearest surface; the window keeps one bad
-disparity from deciding). With a principal-point offset (``cx_right != cx``) the same formula
+disparity from deciding), over the detection's own mask pixels only: an occluder in front of
+part of the window must not lend the fruit its depth. With a principal-point offset (``cx_right != cx``) the same formula
 reads ``minor_axis_px · Z / fx`` with ``Z`` the rig's depth of ``d`` (CONTRACTS.md §1), which is
 what is computed.
 
@@ -58,14 +59,25 @@ def outline_points(det: FruitletDetection) -> tuple[np.ndarray, float]:
     return c + np.asarray(det.origin, dtype=np.float64), 1.0
 
 
-def centre_disparity(disparity: np.ndarray, u: float, v: float, side_px: int) -> float:
-    """Largest finite disparity in the ``side_px`` square window centred at (u, v); NaN if none."""
+def centre_disparity(
+    disparity: np.ndarray, u: float, v: float, side_px: int, mask: np.ndarray | None = None
+) -> float:
+    """Largest finite disparity in the ``side_px`` square window centred at (u, v); NaN if none.
+
+    Args:
+        mask: optional (H, W) bool: only these pixels count (the fruit's own visible pixels, so
+            that a leaf in front of part of the window does not give the fruit its depth).
+    """
     h, w = disparity.shape
     half = side_px // 2
     x, y = int(round(u)), int(round(v))
-    win = disparity[max(0, y - half) : min(h, y + half + 1), max(0, x - half) : min(w, x + half + 1)]
-    finite = win[np.isfinite(win)]
-    return float(finite.max()) if finite.size else float("nan")
+    rows = slice(max(0, y - half), min(h, y + half + 1))
+    cols = slice(max(0, x - half), min(w, x + half + 1))
+    win = disparity[rows, cols]
+    ok = np.isfinite(win)
+    if mask is not None:
+        ok &= mask[rows, cols]
+    return float(win[ok].max()) if ok.any() else float("nan")
 
 
 def size_detection(
@@ -81,7 +93,7 @@ def size_detection(
     (u, v), (a, b), angle = cv2.fitEllipse(pts.astype(np.float32).reshape(-1, 1, 2))
     major, minor = max(a, b) + correction, min(a, b) + correction
     side = max(3, int(round(window_fraction * minor)) | 1)
-    d = centre_disparity(disparity, u, v, side)
+    d = centre_disparity(disparity, u, v, side, det.full_mask(disparity.shape))
     if not math.isfinite(d) or d + rig.doffs_px <= 0:
         return FruitSize(
             float(u),

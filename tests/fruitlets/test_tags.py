@@ -72,3 +72,22 @@ def test_tag_pose_from_stereo_recovers_a_tilted_plane():
     assert tag_mask(tag, (240, 320)).sum() > 0
     # no disparity on the tag: no pose
     assert tag_pose_from_stereo(tag, np.full_like(disparity, np.nan), RIG) is None
+
+
+def test_real_photos_keep_every_tag_through_the_confidence_filter():
+    """Real tag photos (tests/data/apriltag_duckietown_dt, BSD-2-Clause): the pipeline's filter
+    (hamming, decision margin) keeps every tag; one tag gives the cluster id, several are ambiguous."""
+    import cv2
+    import yaml
+
+    from tests.sim.test_real_apriltags import DATA, EXPECTED_IDS
+
+    info = yaml.safe_load((DATA / "test_info.yaml").read_text())
+    grey = cv2.imread(str(DATA / info["sample_test"]["file"]), cv2.IMREAD_GRAYSCALE)
+    found = detect_tags(grey)
+    assert {t.tag_id for t in found} == EXPECTED_IDS["test_image.png"]
+    with pytest.raises(InputError, match="ambiguous"):
+        cluster_tag(found, "test_image.png")
+    for name in [f for f in info["rotation_test"]["files"] if (DATA / f).is_file()]:
+        one = detect_tags(cv2.imread(str(DATA / name), cv2.IMREAD_GRAYSCALE))
+        assert cluster_tag(one, name).tag_id == 76
