@@ -19,6 +19,7 @@ from typing import Any
 import dagster as dg
 import yaml
 
+from smallcrop_pipelines.assets.association import ASSOCIATION_ASSETS
 from smallcrop_pipelines.assets.captures import CAPTURES, build_capture_sensor
 from smallcrop_pipelines.assets.fruitlets import FRUITLET_ASSETS, FRUITLET_CAPTURE_ASSETS, fruitlet_tracks
 from smallcrop_pipelines.assets.growth import GROWTH_ASSETS, fruitlet_growth, growth_summary
@@ -130,7 +131,14 @@ def build_definitions(
     out = out or os.environ.get("SMALLCROP_OUT", "out")
     env = env or os.environ.get("SMALLCROP_ENV", "local")
     return dg.Definitions(
-        assets=[*STEREO_ASSETS, *FRUITLET_ASSETS, *GROWTH_ASSETS, *REPORT_ASSETS, *SEGMENTATION_ASSETS],
+        assets=[
+            *STEREO_ASSETS,
+            *FRUITLET_ASSETS,
+            *GROWTH_ASSETS,
+            *REPORT_ASSETS,
+            *SEGMENTATION_ASSETS,
+            *ASSOCIATION_ASSETS,
+        ],
         jobs=[stereo_job, capture_job, season_job, growth_job, report_job],
         schedules=[build_report_schedule(report_job)],
         sensors=[build_capture_sensor(capture_job)],

@@ -8,12 +8,13 @@ detection (its fruit id and whether it belongs to the target cluster):
 * detections are the truth instance masks of the visible fruitlets with the faults of a real
   detector (:class:`DetectionNoise`: small fruit missed, masks a pixel too big or small, a few
   cluster / non-cluster labels wrong, scores spread);
-* the disparity is the rendered depth through
+* the disparity is what the pipeline computes: the project's SGBM on the rendered stereo pair
+  (:func:`sgbm_disparity_of`; or, with ``disparity="depth"``, the rendered depth through
   :func:`~smallcrop_pipelines.stereo.reproject.disparity_from_depth` with sub-pixel noise, holes
-  at depth edges, random blotches and a few outliers, like a block matcher's;
+  at depth edges, random blotches and a few outliers, :func:`noisy_disparity`);
 * the tag is found by :func:`~smallcrop_pipelines.fruitlets.tags.detect_tags` on the left image
   and posed by :func:`~smallcrop_pipelines.fruitlets.tags.tag_pose_from_stereo`; fruit centres
-  are the median of their masks' 3-D points, in the tag frame (:func:`centres_in_tag_frame`).
+  in the tag frame are computed as the pipeline's sizing does (:func:`centres_in_tag_frame`).
 
 For training a capture is kept as a :class:`CaptureRecord`: the arrays cropped around its
 nodes (so a season's set stays small) and cached on disk, one ``.npz`` per season.
@@ -44,7 +45,32 @@ from smallcrop_pipelines.fruitlets.detections import FruitletDetection
 from smallcrop_pipelines.fruitlets.tags import TagDetection, detect_tags, tag_pose_from_stereo
 
 #: Bumped whenever what a record holds or how it is made changes (invalidates caches).
-DATASET_VERSION = 1
+DATASET_VERSION = 3
+#: Simulator sources whose content is part of a cached season's key (a changed simulator never
+#: reuses a season simulated by an older one).
+_SIM_SOURCES = (
+    "season.py",
+    "generate.py",
+    "render.py",
+    "scene.py",
+    "apriltag.py",
+    "texture.py",
+    "shapes.py",
+    "geometry.py",
+)
+
+
+def simulator_fingerprint() -> str:
+    """sha256 (12 hex) of the simulator's source files."""
+    from smallcrop_pipelines import sim
+
+    h = hashlib.sha256()
+    folder = Path(sim.__file__).parent
+    for name in _SIM_SOURCES:
+        path = folder / name
+        h.update(name.encode())
+        h.update(path.read_bytes() if path.is_file() else b"-")
+    return h.hexdigest()[:12]
 
 
 # --------------------------------------------------------------------------- simulator levels
@@ -183,34 +209,64 @@ def noisy_disparity(
     return disp
 
 
+#: Where the disparity comes from: the project's SGBM backend with its defaults on the rendered
+#: stereo pair (what the pipeline computes; the default), or the rendered depth through
+#: :func:`~smallcrop_pipelines.stereo.reproject.disparity_from_depth` with the faults of
+#: :func:`noisy_disparity`.
+DISPARITY_SOURCES = ("sgbm", "depth")
+#: The SGBM backend's defaults (``resources.disparity.SgbmDisparity``); matching is at half of
+#: 1440 px width, so smaller captures are matched at a proportionally finer scale.
+SGBM_WORKING_DISTANCE_M = 0.3
+SGBM_BLOCK_SIZE_PX = 5
+
+
+def sgbm_disparity_of(left: np.ndarray, right: np.ndarray, rig: StereoRig) -> np.ndarray:
+    """(H, W) float32 disparity of a rendered pair as the pipeline's default SGBM backend computes it."""
+    from smallcrop_pipelines.stereo.disparity import (
+        DEPTH_TOLERANCE,
+        MIN_TEXTURE_SNR,
+        sgbm_disparity,
+        working_range_px,
+    )
+
+    min_d, num_d = working_range_px(rig, SGBM_WORKING_DISTANCE_M, DEPTH_TOLERANCE)
+    downscale = max(1, int(round(2 * rig.width / 1440)))
+    return sgbm_disparity(
+        left,
+        right,
+        min_disparity_px=min_d,
+        num_disparities=num_d,
+        block_size_px=SGBM_BLOCK_SIZE_PX,
+        downscale=downscale,
+        min_texture_snr=MIN_TEXTURE_SNR,
+    ).astype(np.float32)
+
+
 def centres_in_tag_frame(
     detections: Sequence[FruitletDetection],
     disparity: np.ndarray,
     rig: StereoRig,
     T_camera_tag: np.ndarray | None,
-    *,
-    min_points: int = 5,
 ) -> np.ndarray:
-    """(N, 3) fruit centres in the tag frame: the median 3-D point of each mask's valid disparities.
+    """(N, 3) fruit centres in the tag frame as the fruitlet pipeline's ``fruitlet_sizes`` has them:
+    the ellipse centre at the depth of the largest disparity in the window of
+    :func:`~smallcrop_pipelines.fruitlets.sizing.size_detection` (the fruit's near surface).
 
-    NaN rows where the tag pose is unknown or a mask has fewer than ``min_points`` valid pixels.
+    NaN rows where the tag pose is unknown or the fruit got no disparity.
     """
-    from smallcrop_pipelines.stereo.reproject import points_from_disparity
+    from smallcrop_pipelines.fruitlets.sizing import size_detection
 
     out = np.full((len(detections), 3), np.nan)
     if T_camera_tag is None or not detections:
         return out
-    points = points_from_disparity(np.asarray(disparity, dtype=np.float32), rig)
-    T_tag_camera = np.linalg.inv(T_camera_tag)
+    R, t = T_camera_tag[:3, :3], T_camera_tag[:3, 3]
     for k, det in enumerate(detections):
-        x0, y0 = det.origin
-        hh, ww = det.mask.shape
-        sub = points[y0 : y0 + hh, x0 : x0 + ww][det.mask[: points.shape[0] - y0, : points.shape[1] - x0]]
-        sub = sub[np.all(np.isfinite(sub), axis=1)]
-        if len(sub) < min_points:
+        s = size_detection(det, disparity, rig)
+        if not np.isfinite(s.disparity_px) or s.disparity_px + rig.doffs_px <= 0:
             continue
-        c = np.median(sub.astype(np.float64), axis=0)
-        out[k] = T_tag_camera[:3, :3] @ c + T_tag_camera[:3, 3]
+        z = rig.depth_m(s.disparity_px)
+        cam = np.array([(s.u_px - rig.cx) * z / rig.fx, (s.v_px - rig.cy) * z / rig.fy, z])
+        out[k] = (cam - t) @ R
     return out
 
 
@@ -229,13 +285,28 @@ class LabelledCapture:
     target: np.ndarray
 
 
+#: Where detections come from: the truth masks with a detector's faults (:class:`DetectionNoise`),
+#: or the project's classical segmenter (:mod:`smallcrop_pipelines.fruitlets.classical`), each of
+#: whose detections is labelled with the fruit it covers most (false positives get fresh ids).
+DETECTORS = ("truth", "classical")
+
+
 def labelled_capture(
-    cap: Any, rng: np.random.Generator, noise: DetectionNoise = DetectionNoise()
+    cap: Any,
+    rng: np.random.Generator,
+    noise: DetectionNoise = DetectionNoise(),
+    detector: str = "truth",
+    disparity: str = "sgbm",
 ) -> LabelledCapture | None:
     """The observation and truth of one :class:`~smallcrop_pipelines.sim.season.SeasonCapture`.
 
     Returns None when the tag is not found in the left image (the pipeline would reject the capture).
     """
+    if detector not in DETECTORS:
+        raise ValueError(f"detector must be one of {DETECTORS} (got {detector!r})")
+    if disparity not in DISPARITY_SOURCES:
+        raise ValueError(f"disparity must be one of {DISPARITY_SOURCES} (got {disparity!r})")
+    source = disparity
     import datetime as dt
 
     view, scene = cap.view, cap.scene
@@ -245,15 +316,20 @@ def labelled_capture(
     if not tags:
         return None
     tag = tags[0]
-    disparity = noisy_disparity(view.depth_m, rig, rng, noise)
+    if source == "sgbm":
+        disparity = sgbm_disparity_of(view.left, view.right, rig)
+    else:
+        disparity = noisy_disparity(view.depth_m, rig, rng, noise)
     T = tag_pose_from_stereo(tag, disparity, rig)
 
     f2 = (rig.width / 1440.0) ** 2
     objects = {o.id: o for o in scene.objects}
     fruit_of = {oid: fid for fid, oid in cap.fruit_object_ids.items()}
     dets: list[tuple[FruitletDetection, int, bool]] = []
+    if detector == "classical":
+        dets = _classical_detections(view, objects, fruit_of, disparity, tag, rng)
     kernel = np.ones((3, 3), np.uint8)
-    for label, oid in sorted(view.label_to_id.items()):
+    for label, oid in sorted(view.label_to_id.items()) if detector == "truth" else ():
         obj = objects.get(oid)
         if obj is None or obj.kind != "fruitlet" or oid not in fruit_of:
             continue
@@ -292,6 +368,46 @@ def labelled_capture(
         np.array([fid for _, fid, _ in dets], dtype=np.int64),
         np.array([t for _, _, t in dets], dtype=bool),
     )
+
+
+def _classical_detections(
+    view, objects, fruit_of, disparity, tag, rng
+) -> list[tuple[FruitletDetection, int, bool]]:
+    """The classical segmenter's detections, each labelled with the fruit whose visible pixels it
+    covers most (at least half of the detection; one detection per fruit: the largest overlap)."""
+    from smallcrop_pipelines.fruitlets.classical import segment_fruitlets
+
+    found = [f.detection for f in segment_fruitlets(view.left, disparity, view.rig, tag)]
+    fruit_labels = {
+        label: oid
+        for label, oid in view.label_to_id.items()
+        if oid in fruit_of and objects.get(oid) is not None and objects[oid].kind == "fruitlet"
+    }
+    best: dict[int, tuple[int, int]] = {}  # object id -> (overlap, detection index)
+    owner: list[int | None] = []
+    for k, det in enumerate(found):
+        x0, y0 = det.origin
+        hh, ww = det.mask.shape
+        labels = view.instance_mask[y0 : y0 + hh, x0 : x0 + ww][
+            det.mask[: view.instance_mask.shape[0] - y0, : view.instance_mask.shape[1] - x0]
+        ]
+        values, counts = np.unique(labels[labels > 0], return_counts=True)
+        choice = None
+        for label, count in sorted(zip(values.tolist(), counts.tolist(), strict=True), key=lambda x: -x[1]):
+            if label in fruit_labels and count >= 0.5 * det.area_px:
+                choice = fruit_labels[label]
+                if count > best.get(choice, (0, -1))[0]:
+                    best[choice] = (count, k)
+            break
+        owner.append(choice)
+    out = []
+    for k, det in enumerate(found):
+        oid = owner[k]
+        if oid is not None and best[oid][1] == k:
+            out.append((det, fruit_of[oid], bool(objects[oid].target)))
+        else:  # a false positive or a second detection of one fruit: a fruit of its own
+            out.append((det, -int(rng.integers(1, 2**62)), False))
+    return out
 
 
 # --------------------------------------------------------------------------- compact records
@@ -473,6 +589,8 @@ class SeasonSpec:
     height: int
     levels: SimLevels = DEFAULT_LEVELS
     noise: DetectionNoise = DetectionNoise()
+    detector: str = "truth"
+    disparity: str = "sgbm"
 
     def key(self) -> str:
         text = json.dumps(
@@ -484,6 +602,9 @@ class SeasonSpec:
                 "size": [self.width, self.height],
                 "levels": self.levels.to_dict(),
                 "noise": asdict(self.noise),
+                "simulator": simulator_fingerprint(),
+                **({"detector": self.detector} if self.detector != "truth" else {}),
+                "disparity": self.disparity,
             },
             sort_keys=True,
         )
@@ -500,7 +621,7 @@ def labelled_season(spec: SeasonSpec) -> Iterator[LabelledCapture]:
             n_clusters=spec.n_clusters, days=spec.days, seed=spec.seed, width=spec.width, height=spec.height
         )
         for cap in caps:
-            lab = labelled_capture(cap, rng, spec.noise)
+            lab = labelled_capture(cap, rng, spec.noise, spec.detector, spec.disparity)
             if lab is not None:
                 yield lab
 
@@ -582,6 +703,8 @@ def season_specs(
     height: int = 480,
     level_cycle: Sequence[str] = ("default", "default", "medium", "hard"),
     noise: DetectionNoise = DetectionNoise(),
+    detector: str = "truth",
+    disparity: str = "sgbm",
 ) -> list[SeasonSpec]:
     """``count`` seasons with seeds ``first_seed, first_seed + 1, ...``; season ``k`` has the levels
     ``level_cycle[k % len(level_cycle)]`` (names of :data:`LEVELS`)."""
@@ -590,7 +713,19 @@ def season_specs(
         name = level_cycle[k % len(level_cycle)]
         if name not in LEVELS:
             raise ValueError(f"unknown levels {name!r} (known: {', '.join(LEVELS)})")
-        out.append(SeasonSpec(first_seed + k, n_clusters, tuple(days), width, height, LEVELS[name], noise))
+        out.append(
+            SeasonSpec(
+                first_seed + k,
+                n_clusters,
+                tuple(days),
+                width,
+                height,
+                LEVELS[name],
+                noise,
+                detector,
+                disparity,
+            )
+        )
     return out
 
 

@@ -130,6 +130,27 @@ def _jittered(box: np.ndarray, jitter: np.ndarray | None) -> np.ndarray:
     return np.array([cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2])
 
 
+def _visual_crop(image: np.ndarray, vbox: np.ndarray, size: int, scale: float) -> np.ndarray:
+    """(3, size, size) float32 crop of ``vbox``; the region is first reduced by ``scale`` (area
+    averaging) when the capture is wider than the working resolution."""
+    h, w = image.shape[:2]
+    if scale < 1.0:
+        x0, y0 = int(max(0, np.floor(vbox[0]) - 2)), int(max(0, np.floor(vbox[1]) - 2))
+        x1, y1 = int(min(w, np.ceil(vbox[2]) + 2)), int(min(h, np.ceil(vbox[3]) + 2))
+        if x1 <= x0 or y1 <= y0:
+            return np.zeros((3, size, size), dtype=np.float32)
+        dsize = (max(1, round((x1 - x0) * scale)), max(1, round((y1 - y0) * scale)))
+        region = cv2.resize(image[y0:y1, x0:x1], dsize, interpolation=cv2.INTER_AREA)
+        sx, sy = dsize[0] / (x1 - x0), dsize[1] / (y1 - y0)
+        box = np.array([(vbox[0] - x0) * sx, (vbox[1] - y0) * sy, (vbox[2] - x0) * sx, (vbox[3] - y0) * sy])
+    else:
+        region, box = image, vbox
+    crop = cv2.warpAffine(
+        region, _affine(box, size), (size, size), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT
+    )
+    return crop.transpose(2, 0, 1).astype(np.float32) / 255.0
+
+
 def reference_disparity(
     disparity: np.ndarray | None, tag: TagDetection | None, detections: Sequence[FruitletDetection]
 ) -> float:
@@ -243,33 +264,12 @@ def node_arrays(
             np.zeros(0, bool),
         )
 
-    # working-resolution image region covering every visual crop
     vis_boxes = [_grow(b, visual_context) for b in boxes]
-    allb = np.array(vis_boxes)
-    rx0 = int(max(0, np.floor(allb[:, 0].min()) - 2))
-    ry0 = int(max(0, np.floor(allb[:, 1].min()) - 2))
-    rx1 = int(min(w, np.ceil(allb[:, 2].max()) + 2))
-    ry1 = int(min(h, np.ceil(allb[:, 3].max()) + 2))
-    if rx1 <= rx0 or ry1 <= ry0:
-        rx0, ry0, rx1, ry1 = 0, 0, w, h
-    region = image[ry0:ry1, rx0:rx1]
-    if scale < 1.0:
-        size = (max(1, round(region.shape[1] * scale)), max(1, round(region.shape[0] * scale)))
-        region = cv2.resize(region, size, interpolation=cv2.INTER_AREA)
-    sx_r = region.shape[1] / max(rx1 - rx0, 1)
-    sy_r = region.shape[0] / max(ry1 - ry0, 1)
 
     grid = (np.arange(P, dtype=np.float64) + 0.5) / P
     disp = None if disparity is None else np.asarray(disparity, dtype=np.float32)
     for n, (box, vbox, mask) in enumerate(zip(boxes, vis_boxes, masks, strict=True)):
-        # visual: box (in region px at working resolution) -> V x V
-        rb = np.array(
-            [(vbox[0] - rx0) * sx_r, (vbox[1] - ry0) * sy_r, (vbox[2] - rx0) * sx_r, (vbox[3] - ry0) * sy_r]
-        )
-        crop = cv2.warpAffine(
-            region, _affine(rb, V), (V, V), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT
-        )
-        visual[n] = crop.transpose(2, 0, 1).astype(np.float32) / 255.0
+        visual[n] = _visual_crop(image, vbox, V, scale)
         # positional channels over the (jittered) box at the capture's resolution
         A = _affine(box, P)
         if disp is not None and np.isfinite(d_ref) and d_ref > 0:

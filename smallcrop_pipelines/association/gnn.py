@@ -12,9 +12,10 @@ Nodes are the fruitlet detections and the cluster tag of a capture. Each node ca
 Node initialisation (eq. 5.2): ``x0 = [CNN_denc(d) + CNN_penc(p) (+ MLP_cenc(c)) ‖ s ‖ t]``.
 ``L`` residual message-passing layers alternate self- and cross-edges (eq. 5.4), with
 multi-head scaled dot-product attention (eq. 5.5–5.6) and one MLP per layer; final linear
-projections give the matching descriptors (eq. 5.7), inner products the score matrix (eq. 5.8)
-(tag–fruitlet entries are excluded: a tag never matches a fruitlet), a learnable dustbin ``z`` augments it (eq. 5.9) and log-space Sinkhorn iterations solve the
-partial assignment with the marginals of eq. 5.10. :func:`assignment_loss` is eq. 5.11 over the
+projections give the matching descriptors (eq. 5.7), inner products the score matrix (eq. 5.8;
+tag–fruitlet entries are excluded: a tag never matches a fruitlet), a learnable dustbin ``z``
+augments it (eq. 5.9) and log-space Sinkhorn iterations solve the partial assignment with the
+marginals of eq. 5.10. :func:`assignment_loss` is eq. 5.11 over the
 labelled (cluster) fruitlets only; :func:`mutual_matches` extracts matches by mutual best with a
 threshold.
 
@@ -229,6 +230,20 @@ def log_sinkhorn(
     return couplings + u[:, :, None] + v[:, None, :] - norm[:, None, None]
 
 
+def _stack(a: NodeBatch, b: NodeBatch, k: int) -> NodeBatch:
+    """Sides A and B as one batch (A's graphs first), both padded to ``k`` nodes."""
+
+    def pad(t: torch.Tensor) -> torch.Tensor:
+        extra = k - t.shape[1]
+        if extra == 0:
+            return t
+        return torch.cat([t, t.new_zeros((t.shape[0], extra, *t.shape[2:]))], dim=1)
+
+    return NodeBatch(
+        *(torch.cat([pad(getattr(a, f.name)), pad(getattr(b, f.name))]) for f in fields(NodeBatch))
+    )
+
+
 class AttentionalAssociationNet(nn.Module):
     """The whole network of thesis Fig. 5.6: two captures' nodes -> ``log P̄``."""
 
@@ -264,13 +279,21 @@ class AttentionalAssociationNet(nn.Module):
 
     def forward(self, a: NodeBatch, b: NodeBatch) -> torch.Tensor:
         """``log P̄`` (B, M + 1, N + 1) of each pair of the batch (eq. 5.4–5.10)."""
-        xa, xb = self.encode(a), self.encode(b)
-        for k, layer in enumerate(self.gnn):
-            if k % 2 == 0:  # self-edges
-                xa, xb = layer(xa, xa, a.mask), layer(xb, xb, b.mask)
-            else:  # cross-edges (both updates from the previous features)
-                xa, xb = layer(xa, xb, b.mask), layer(xb, xa, a.mask)
-        fa, fb = self.final_proj(xa), self.final_proj(xb)
+        # both sides run as one batch of 2B graphs padded to the larger node count: the same
+        # arithmetic as side by side, half the operator calls (what a small graph's time is made of)
+        nb_, m, n = a.mask.shape[0], a.mask.shape[1], b.mask.shape[1]
+        k = max(m, n)
+        both = _stack(a, b, k)
+        x = self.encode(both)
+        mask = both.mask
+        swap_mask = torch.cat([mask[nb_:], mask[:nb_]])
+        for i, layer in enumerate(self.gnn):
+            if i % 2 == 0:  # self-edges
+                x = layer(x, x, mask)
+            else:  # cross-edges (both sides updated from the previous features)
+                x = layer(x, torch.cat([x[nb_:], x[:nb_]]), swap_mask)
+        f = self.final_proj(x)
+        fa, fb = f[:nb_, :m], f[nb_:, :n]
         scores = fa @ fb.transpose(1, 2) / self.config.dim**0.5
         # a tag never matches a fruitlet: those entries get no mass (only the dustbins are left
         # to a capture's fruitlets when the other capture has none)
@@ -297,19 +320,15 @@ class PairLabels:
         return len(self.matches) + len(self.unmatched_a) + len(self.unmatched_b)
 
 
-def assignment_loss(
-    log_p: torch.Tensor, labels: list[PairLabels], mask_a: torch.Tensor, mask_b: torch.Tensor
-) -> torch.Tensor:
+def assignment_loss(log_p: torch.Tensor, labels: list[PairLabels]) -> torch.Tensor:
     """Eq. 5.11, the partial-assignment negative log-likelihood, averaged over each pair's terms
     and then over the pairs that have any (nodes without a label contribute nothing).
 
     Args:
         log_p: (B, M + 1, N + 1) from :class:`AttentionalAssociationNet`; the dustbins are the
-            last row and column.
+            last row and column (padding lies between the real nodes and the dustbins).
         labels: one :class:`PairLabels` per pair.
-        mask_a, mask_b: the batch's node masks (to locate nothing: the dustbins are last).
     """
-    del mask_a, mask_b
     bins_a, bins_b = log_p.shape[1] - 1, log_p.shape[2] - 1
     total = log_p.new_zeros(())
     counted = 0

@@ -4,8 +4,10 @@
 features of each capture (:func:`~.features.observation_nodes`) are computed once per
 observation and kept while the observation lives (a capture is matched against several earlier
 ones by :func:`~smallcrop_pipelines.fruitlets.association.build_tracks`); matches are mutual
-best pairs of fruitlets with ``P`` above the threshold of which at least one is in the cluster
-(or both: the thesis's rule, :attr:`GNNMatcher.both_in_cluster`).
+best pairs of fruitlets with ``P`` above the threshold whose tag-frame centres are not absurdly far
+apart, kept by the :data:`PAIR_RULES` rule: by default when at least one of the two detections is
+in the cluster (the network is trained on cluster fruitlets only, so it has no opinion on pairs of
+two others).
 
 :func:`matcher_for` caches one matcher per (weights file, checksum, device) in the process.
 """
@@ -26,6 +28,50 @@ from smallcrop_pipelines.association.gnn import AttentionalAssociationNet, mutua
 from smallcrop_pipelines.association.train import collate, file_sha256, load_weights, resolve_device
 from smallcrop_pipelines.fruitlets.association import CaptureObservation
 
+#: Which mutual-best pairs are kept: "either" (at least one detection in the cluster, the default),
+#: "both" (both in the cluster: the thesis's rule — a fruitlet whose class is wrong on one day then
+#: cannot be tracked across it), "all" (any class).
+PAIR_RULES = ("either", "both", "all")
+DEFAULT_PAIR_RULE = "either"
+#: Pairs whose tag-frame centres are farther apart than this are never matched (a loose sanity
+#: gate: the Hungarian baseline's is 8 mm; fruit hang 1–2 cm apart and move a few mm a day).
+DEFAULT_GATE_M = 0.03
+
+
+def select_pairs(
+    log_p: np.ndarray,
+    na: NodeArrays,
+    nb: NodeArrays,
+    centres_a: np.ndarray | None,
+    centres_b: np.ndarray | None,
+    *,
+    threshold: float,
+    rule: str = DEFAULT_PAIR_RULE,
+    gate_m: float = DEFAULT_GATE_M,
+) -> list[tuple[int, int]]:
+    """Detection pairs from ``log P̄``: mutual best fruitlet nodes above ``threshold`` kept by
+    ``rule`` (:data:`PAIR_RULES`) whose centres, when known, are within ``gate_m`` (``<= 0``: no gate)."""
+    if rule not in PAIR_RULES:
+        raise ValueError(f"rule must be one of {PAIR_RULES} (got {rule!r})")
+    found = mutual_matches(
+        torch.from_numpy(np.asarray(log_p)),
+        threshold,
+        torch.from_numpy(na.detection >= 0),
+        torch.from_numpy(nb.detection >= 0),
+    )
+    out = []
+    for i, j, _ in found:
+        ia, ib = bool(na.in_cluster[i]), bool(nb.in_cluster[j])
+        if (rule == "both" and not (ia and ib)) or (rule == "either" and not (ia or ib)):
+            continue
+        da, db = int(na.detection[i]), int(nb.detection[j])
+        if gate_m > 0 and centres_a is not None and centres_b is not None:
+            ca, cb = np.asarray(centres_a[da]), np.asarray(centres_b[db])
+            if np.all(np.isfinite(ca)) and np.all(np.isfinite(cb)) and np.linalg.norm(ca - cb) > gate_m:
+                continue
+        out.append((da, db))
+    return out
+
 
 class GNNMatcher:
     """A trained network as a :data:`~smallcrop_pipelines.fruitlets.association.Matcher`."""
@@ -35,7 +81,8 @@ class GNNMatcher:
         model: AttentionalAssociationNet,
         *,
         threshold: float = DEFAULT_MATCH_THRESHOLD,
-        both_in_cluster: bool = False,
+        rule: str = DEFAULT_PAIR_RULE,
+        gate_m: float = DEFAULT_GATE_M,
         device: str = "cpu",
         info: dict | None = None,
         sha256: str | None = None,
@@ -43,7 +90,10 @@ class GNNMatcher:
         self.device = resolve_device(device)
         self.model = model.eval().to(self.device)
         self.threshold = float(threshold)
-        self.both_in_cluster = bool(both_in_cluster)
+        if rule not in PAIR_RULES:
+            raise ValueError(f"rule must be one of {PAIR_RULES} (got {rule!r})")
+        self.rule = rule
+        self.gate_m = float(gate_m)
         self.info = info or {}
         self.sha256 = sha256
         self._nodes: weakref.WeakKeyDictionary[CaptureObservation, NodeArrays] = weakref.WeakKeyDictionary()
@@ -86,33 +136,34 @@ class GNNMatcher:
         current: CaptureObservation,
         *,
         threshold: float | None = None,
-        both_in_cluster: bool | None = None,
+        rule: str | None = None,
+        gate_m: float | None = None,
     ) -> list[tuple[int, int]]:
         """Pairs (detection id in ``previous``, detection id in ``current``).
 
-        Mutual best pairs of fruitlet nodes with ``P`` above the threshold, kept when at least one
-        of the two detections is in the cluster (``both_in_cluster``: when both are — the thesis's
-        rule; a fruitlet whose class is wrong on one day then cannot be tracked across it).
+        Mutual best pairs of fruitlet nodes with ``P`` above the threshold, kept by ``rule``
+        (:data:`PAIR_RULES`), whose tag-frame centres, where both are known, are at most ``gate_m``
+        apart (None: the matcher's settings).
         """
-        both = self.both_in_cluster if both_in_cluster is None else both_in_cluster
+        rule = self.rule if rule is None else rule
         na, nb = self.nodes(previous), self.nodes(current)
-        if both and not (na.in_cluster.any() and nb.in_cluster.any()):
+        if not ((na.detection >= 0).any() and (nb.detection >= 0).any()):
             return []
-        if not (na.in_cluster.any() or nb.in_cluster.any()):
+        if rule == "both" and not (na.in_cluster.any() and nb.in_cluster.any()):
+            return []
+        if rule == "either" and not (na.in_cluster.any() or nb.in_cluster.any()):
             return []
         log_p, na, nb = self.log_assignment(previous, current)
-        pairs = mutual_matches(
-            torch.from_numpy(log_p),
-            self.threshold if threshold is None else float(threshold),
-            torch.from_numpy(na.detection >= 0),
-            torch.from_numpy(nb.detection >= 0),
+        return select_pairs(
+            log_p,
+            na,
+            nb,
+            previous.centres_tag_m,
+            current.centres_tag_m,
+            threshold=self.threshold if threshold is None else float(threshold),
+            rule=rule,
+            gate_m=self.gate_m if gate_m is None else float(gate_m),
         )
-        keep = np.logical_and if both else np.logical_or
-        return [
-            (int(na.detection[i]), int(nb.detection[j]))
-            for i, j, _ in pairs
-            if keep(na.in_cluster[i], nb.in_cluster[j])
-        ]
 
     __call__ = match
 

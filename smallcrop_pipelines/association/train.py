@@ -182,6 +182,8 @@ def collate(nodes: Sequence[NodeArrays], device: torch.device | str = "cpu") -> 
 class MatchCounts:
     """Counts behind precision, recall and the matching score (thesis §5.3.3).
 
+    Only target-cluster fruitlets are labelled (as in the thesis): precision is over the predicted
+    pairs that involve one, recall over the true matches between two of them.
     ``correct_nodes / target_nodes`` per pair is the matching score: a target-cluster fruitlet of
     either capture is correctly associated when its predicted partner is its true one (none
     when its fruit is not in the other capture); the score of a set is the mean over pairs.
@@ -224,14 +226,15 @@ def pair_counts(
     pred = {(int(i), int(j)) for i, j in predicted}
     pa = {i: j for i, j in pred}
     pb = {j: i for i, j in pred}
-    correct = sum(1 for i, j in pred if fruit_a[i] == fruit_b[j])
+    scored = [(i, j) for i, j in pred if target_a[i] or target_b[j]]
+    correct = sum(1 for i, j in scored if fruit_a[i] == fruit_b[j])
     ok_nodes = 0
     for i, j in matches:
         ok_nodes += (pa.get(i) == j) + (pb.get(j) == i)
     ok_nodes += sum(1 for i in ua if i not in pa) + sum(1 for j in ub if j not in pb)
     n_nodes = 2 * len(matches) + len(ua) + len(ub)
     return MatchCounts(
-        predicted=len(pred),
+        predicted=len(scored),
         predicted_correct=correct,
         true_matches=len(truth),
         found=len(truth & pred),
@@ -240,21 +243,18 @@ def pair_counts(
     )
 
 
-def sample_matches(
-    log_p: torch.Tensor, s: PairSample, threshold: float, both_in_cluster: bool = False
-) -> list[tuple[int, int]]:
+def sample_matches(log_p: torch.Tensor, s: PairSample, threshold: float) -> list[tuple[int, int]]:
     """Node pairs predicted for one sample of a (padded) batch: mutual best fruitlet pairs above
-    ``threshold`` with at least one (``both_in_cluster``: both) in-cluster detection."""
+    ``threshold`` with at least one in-cluster detection (the gnn matcher's default rule)."""
     m, n = len(s.a), len(s.b)
     lp = torch.full((m + 1, n + 1), float(log_p[-1, -1]), dtype=log_p.dtype, device=log_p.device)
     lp[:m, :n] = log_p[:m, :n]
     rows = torch.as_tensor(s.a.detection >= 0, device=log_p.device)
     cols = torch.as_tensor(s.b.detection >= 0, device=log_p.device)
-    keep = np.logical_and if both_in_cluster else np.logical_or
     return [
         (i, j)
         for i, j, _ in mutual_matches(lp, threshold, rows, cols)
-        if keep(s.a.in_cluster[i], s.b.in_cluster[j])
+        if s.a.in_cluster[i] or s.b.in_cluster[j]
     ]
 
 
@@ -286,9 +286,7 @@ def evaluate(
             a = collate([s.a for s in chunk], device)
             b = collate([s.b for s in chunk], device)
             log_p = model(a, b)
-            losses.append(
-                float(assignment_loss(log_p, [s.labels for s in chunk], a.mask, b.mask)) * len(chunk)
-            )
+            losses.append(float(assignment_loss(log_p, [s.labels for s in chunk])) * len(chunk))
             for q, s in enumerate(chunk):
                 pred = sample_matches(log_p[q], s, threshold)
                 counts.add(pair_counts(pred, s.fruit_a, s.target_a, s.fruit_b, s.target_b))
@@ -368,7 +366,7 @@ def _train(records, pairs, gnn, cfg, val_records, val_pairs, dev, log) -> TrainR
         A = collate([s.a for s in samples], dev)
         B = collate([s.b for s in samples], dev)
         log_p = model(A, B)
-        loss = assignment_loss(log_p, [s.labels for s in samples], A.mask, B.mask)
+        loss = assignment_loss(log_p, [s.labels for s in samples])
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)

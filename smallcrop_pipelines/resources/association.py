@@ -13,7 +13,7 @@ asset turns its pairwise matches into tracks with
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Literal
 
 import dagster as dg
 from pydantic import Field
@@ -78,6 +78,18 @@ class AttentionalAssociator(FruitletAssociator):
         lt=1.0,
         description="Mutual best pairs whose assignment probability is above this are matched.",
     )
+    pair_rule: Literal["either", "both", "all"] = Field(
+        default="either",
+        description=(
+            "Which mutual-best pairs are kept: 'either' (one detection in the cluster), 'both' (the "
+            "thesis's rule), 'all' (any class; the network is trained on cluster fruitlets only)."
+        ),
+    )
+    gate_m: float = Field(
+        default=0.03,
+        ge=0.0,
+        description="Pairs whose tag-frame centres are farther apart never match (metres; 0: no gate).",
+    )
     device: str = Field(default="auto", description='"auto" (CUDA when available), "cpu", "cuda", ...')
 
     def _matcher(self) -> Any:
@@ -86,7 +98,9 @@ class AttentionalAssociator(FruitletAssociator):
         return matcher_for(self.weights, self.device)
 
     def match(self, previous: CaptureObservation, current: CaptureObservation) -> list[tuple[int, int]]:
-        return self._matcher().match(previous, current, threshold=self.match_threshold)
+        return self._matcher().match(
+            previous, current, threshold=self.match_threshold, rule=self.pair_rule, gate_m=self.gate_m
+        )
 
     def describe(self) -> dict[str, Any]:
         matcher = self._matcher()
@@ -95,6 +109,8 @@ class AttentionalAssociator(FruitletAssociator):
             "weights": self.weights,
             "sha256": matcher.sha256,
             "match_threshold": self.match_threshold,
+            "pair_rule": self.pair_rule,
+            "gate_m": self.gate_m,
             "device": str(matcher.device),
         }
 

@@ -29,6 +29,7 @@ SEASON = {  # season-wide assets that write DuckDB tables
 OTHER = {  # season-wide assets that write files
     "season_report": {"fruitlet_growth", "growth_summary"},
     "segmentation_model": set(),
+    "association_model": set(),
 }
 EXPECTED_GRAPH = {**PER_CAPTURE, **SEASON, **OTHER}
 

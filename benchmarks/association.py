@@ -1,0 +1,417 @@
+"""Association benchmark: the attentional graph network against the Hungarian baseline (thesis §5.3.3).
+
+Run ``.venv/bin/python benchmarks/association.py [--detector truth classical] [--write]``. On
+simulated fruitlet seasons whose seeds were never used for training (9000… for the simulator's
+default wind, falls and occlusion; 9100… for the harder setting of
+:data:`~smallcrop_pipelines.association.dataset.HARD_LEVELS`), rendered at the production
+resolution (1440×1080) with the pipeline's SGBM disparity and tag-frame centres, every pair of
+captures of one tag on different days is matched by
+
+* ``gnn`` — the shipped weights (``assets/association/association_gnn.pt``),
+* the ablations of thesis Fig. 5.15 right, when their weights are in ``--ablations``
+  (``simple_positional.pt``, ``no_tag.pt``, ``no_score.pt``, ``no_augmentation.pt``, and
+  ``no_centre.pt`` for this project's one addition to the thesis's node features; made with
+  ``--train-ablations [--training-cache DIR]``, which runs the ``association_model`` asset with
+  the shipped weights' configuration and one switch changed),
+* ``hungarian`` — the baseline (tag-frame centres, 8 mm gate),
+
+and scored as in the thesis, over the target-cluster fruitlets: precision and recall of the
+predicted matches, and the matching score — per pair, the share of the target-cluster fruitlets
+of both captures whose association (their partner, or none when their fruit is not in the other
+capture) is correct; averaged over pairs — against the match threshold (Fig. 5.15 left). Also the
+milliseconds per pair on the CPU (features of both captures, the network, the matching; one torch
+thread and torch's default). ``--detector classical`` runs the classical segmenter instead of the
+truth masks (slower: ~1 s per capture). With ``--write`` the results replace the association
+section of ``BENCHMARKS.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from benchmarks.stereo import machine  # noqa: E402
+
+BEGIN, END = "<!-- association:begin -->", "<!-- association:end -->"
+THRESHOLDS = (0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
+ABLATIONS = {
+    "simple_positional": ("simple positional descriptor", {"simple_positional": True}),
+    "no_tag": ("no tag feature", {"use_tag_flag": False}),
+    "no_score": ("no score feature", {"use_score": False}),
+    "no_augmentation": ("no augmentation", {"augment": False}),
+    "no_centre": ("no centre encoder (the thesis's local features only)", {"centre_encoder": False}),
+}
+SETTINGS = {"default": 9000, "hard": 9100}
+#: Pair rules of the gnn: (the matcher's rule, centre gate in m; 0: none).
+RULES = {
+    "either": ("either", 0.03),
+    "both": ("both", 0.03),
+    "all": ("all", 0.03),
+    "either, no gate": ("either", 0.0),
+}
+
+
+def labelled_set(
+    setting: str,
+    seasons: int,
+    clusters: int,
+    width: int,
+    height: int,
+    log,
+    cache=None,
+    detector: str = "truth",
+) -> list:
+    """The labelled captures of a setting (pickled in ``cache``, a development convenience)."""
+    import pickle
+
+    from smallcrop_pipelines.association.dataset import labelled_season, season_specs
+
+    path = None
+    if cache:
+        name = f"{setting}_{SETTINGS[setting]}_{seasons}x{clusters}_{width}x{height}"
+        path = Path(cache) / f"{name}{'' if detector == 'truth' else '_' + detector}.pkl"
+        if path.is_file():
+            with open(path, "rb") as fh:
+                return pickle.load(fh)
+
+    specs = season_specs(
+        SETTINGS[setting],
+        seasons,
+        n_clusters=clusters,
+        width=width,
+        height=height,
+        level_cycle=[setting],
+        detector=detector,
+    )
+    out = []
+    for spec in specs:
+        t = time.perf_counter()
+        caps = list(labelled_season(spec))
+        out.extend(caps)
+        log(f"{setting}: season {spec.seed}: {len(caps)} captures ({time.perf_counter() - t:.0f} s)")
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with open(path, "wb") as fh:
+            pickle.dump(out, fh)
+    return out
+
+
+def pairs_of(caps: list) -> list[tuple[int, int]]:
+    groups: dict[int, list[int]] = {}
+    for k, c in enumerate(caps):
+        groups.setdefault(c.obs.tag_id, []).append(k)
+    out = []
+    for idx in groups.values():
+        idx = sorted(idx, key=lambda k: (caps[k].obs.day, caps[k].obs.capture))
+        for i, a in enumerate(idx):
+            out.extend((a, b) for b in idx[i + 1 :] if caps[b].obs.day != caps[a].obs.day)
+    return out
+
+
+def evaluate_gnn(matcher, caps, pairs) -> tuple[dict[str, dict[float, dict[str, float]]], list[float]]:
+    """Metrics per pair rule (:data:`RULES`) and threshold, and the per-pair milliseconds of
+    ``match`` with the default rule (fresh features for every pair)."""
+    from smallcrop_pipelines.association.inference import select_pairs
+    from smallcrop_pipelines.association.train import MatchCounts, pair_counts
+
+    counts = {rule: {t: MatchCounts() for t in THRESHOLDS} for rule in RULES}
+    ms = []
+    for a, b in pairs:
+        ca, cb = caps[a], caps[b]
+        matcher._nodes.clear()
+        start = time.perf_counter()
+        matcher.match(ca.obs, cb.obs)
+        ms.append((time.perf_counter() - start) * 1000)
+        log_p, na, nb = matcher.log_assignment(ca.obs, cb.obs)
+        for t in THRESHOLDS:
+            for rule, (kept, gate) in RULES.items():
+                pred = select_pairs(
+                    log_p,
+                    na,
+                    nb,
+                    ca.obs.centres_tag_m,
+                    cb.obs.centres_tag_m,
+                    threshold=t,
+                    rule=kept,
+                    gate_m=gate,
+                )
+                counts[rule][t].add(pair_counts(pred, ca.fruit_id, ca.target, cb.fruit_id, cb.target))
+    return {rule: {t: _summary(c) for t, c in by_t.items()} for rule, by_t in counts.items()}, ms
+
+
+def evaluate_hungarian(caps, pairs) -> tuple[dict[str, dict[str, float]], list[float]]:
+    """The baseline as the pipeline calls it ("all": every fruitlet, 8 mm gate) and with
+    ``in_cluster_only`` ("both")."""
+    from smallcrop_pipelines.association.train import MatchCounts, pair_counts
+    from smallcrop_pipelines.fruitlets.association import hungarian_match
+
+    counts = {"all": MatchCounts(), "both": MatchCounts()}
+    ms = []
+    for a, b in pairs:
+        ca, cb = caps[a], caps[b]
+        start = time.perf_counter()
+        pred = hungarian_match(ca.obs, cb.obs)
+        ms.append((time.perf_counter() - start) * 1000)
+        counts["all"].add(pair_counts(pred, ca.fruit_id, ca.target, cb.fruit_id, cb.target))
+        pred = hungarian_match(ca.obs, cb.obs, in_cluster_only=True)
+        counts["both"].add(pair_counts(pred, ca.fruit_id, ca.target, cb.fruit_id, cb.target))
+    return {rule: _summary(c) for rule, c in counts.items()}, ms
+
+
+def _summary(c) -> dict[str, float]:
+    return {
+        "precision": c.precision,
+        "recall": c.recall,
+        "matching_score": c.matching_score,
+        "pairs": c.pairs,
+    }
+
+
+def train_ablations(folder: Path, log, training_cache: str | None = None) -> None:
+    """Train each missing ablation with the ``association_model`` asset (shipped config + one switch)."""
+    import dagster as dg
+
+    from smallcrop_pipelines.assets.association import association_model
+    from smallcrop_pipelines.association import DEFAULT_WEIGHTS
+    from smallcrop_pipelines.association.train import load_weights
+    from smallcrop_pipelines.resources.stores import stores_for_out
+
+    _, info = load_weights(DEFAULT_WEIGHTS)
+    base = dict(info.get("asset_config") or {})
+    if not base:
+        raise SystemExit(f"{DEFAULT_WEIGHTS} records no asset_config: cannot repeat its training")
+    folder.mkdir(parents=True, exist_ok=True)
+    for name, (_, switch) in ABLATIONS.items():
+        target = folder / f"{name}.pt"
+        if target.is_file():
+            continue
+        cfg = {**base, **switch, "weights_out": str(target), "cache_dir": training_cache or ""}
+        log(f"training ablation {name}: {switch}")
+        dg.materialize(
+            [association_model],
+            resources=stores_for_out(folder / "out"),
+            run_config={"ops": {"association_model": {"config": cfg}}},
+        )
+
+
+def run(args, log) -> dict:
+    import torch
+
+    from smallcrop_pipelines.association import DEFAULT_WEIGHTS
+    from smallcrop_pipelines.association.inference import GNNMatcher
+
+    weights = Path(args.weights)
+    models = {"gnn": (str(weights), "cross-day association (ours, shipped)")}
+    abl = Path(args.ablations)
+    for name, (label, _) in ABLATIONS.items():
+        if (abl / f"{name}.pt").is_file():
+            models[name] = (str(abl / f"{name}.pt"), label)
+    matchers = {name: GNNMatcher.load(path, device="cpu") for name, (path, _) in models.items()}
+    result: dict = {
+        "machine": machine(),
+        "date": dt.date.today().isoformat(),
+        "torch": torch.__version__,
+        "weights": str(weights.relative_to(REPO) if weights.is_relative_to(REPO) else weights),
+        "sha256": matchers["gnn"].sha256,
+        "size": [args.width, args.height],
+        "detectors": args.detector,
+        "seasons": args.seasons,
+        "clusters": args.clusters,
+        "models": {k: v[1] for k, v in models.items()},
+        "settings": {},
+    }
+    default_threads = torch.get_num_threads()
+    runs = [(s, d) for d in args.detector for s in args.settings]
+    if args.classical_default_only:
+        runs = [(s, d) for s, d in runs if d == "truth" or s == "default"]
+    for setting, detector in runs:
+        caps = labelled_set(
+            setting, args.seasons, args.clusters, args.width, args.height, log, args.cache, detector
+        )
+        pairs = pairs_of(caps)
+        seeds = [SETTINGS[setting], SETTINGS[setting] + args.seasons - 1]
+        entry: dict = {
+            "seeds": seeds,
+            "captures": len(caps),
+            "pairs": len(pairs),
+            "models": {},
+            "detector": detector,
+        }
+        entry["target_fruitlets"] = int(sum(int(c.target.sum()) for c in caps))
+        h, h_ms = evaluate_hungarian(caps, pairs)
+        entry["hungarian"] = {**h, "ms_median": statistics.median(h_ms)}
+        for name, matcher in matchers.items():
+            torch.set_num_threads(1)
+            metrics, ms1 = evaluate_gnn(matcher, caps, pairs)
+            entry["models"][name] = {"thresholds": metrics, "ms_median_1thread": statistics.median(ms1)}
+            if name == "gnn":
+                torch.set_num_threads(default_threads)
+                _, ms2 = evaluate_gnn(matcher, caps, pairs)
+                entry["models"][name]["ms_median_default_threads"] = statistics.median(ms2)
+                entry["models"][name]["ms_p90_1thread"] = sorted(ms1)[int(0.9 * (len(ms1) - 1))]
+            log(f"{setting}, {detector}: {name} done")
+        torch.set_num_threads(default_threads)
+        label = setting if detector == "truth" else f"{setting}, {detector} detections"
+        result["settings"][label] = entry
+    result["default_threads"] = default_threads
+    result["default_weights_is_shipped"] = weights.resolve() == Path(DEFAULT_WEIGHTS).resolve()
+    return result
+
+
+def _pct(x: float) -> str:
+    return "–" if x != x else f"{100 * x:.1f} %"
+
+
+def format_result(r: dict, threshold: float) -> str:
+    lines = [
+        "## Association (`benchmarks/association.py`)",
+        "",
+        f"Machine: {r['machine']}, torch {r['torch']}. Date: {r['date']}.",
+        f"Weights: `{r['weights']}` (sha256 `{r['sha256'][:16]}…`). Captures rendered at "
+        f"{r['size'][0]}×{r['size'][1]}; per setting {r['seasons']} seasons × {r['clusters']} clusters × 4 days "
+        "(seeds never used for training); every pair of days of a tag. Disparity: the pipeline's default "
+        "SGBM on the rendered pair; fruit centres in the tag frame as `fruitlet_sizes` computes them. "
+        "Detections: the truth masks with a detector's faults (misses, ±1 px masks, 3 % wrong classes), "
+        "or, in the rows marked so, the classical segmenter's (labelled with the fruit they cover).",
+        "Targets (issue 4): matching score ≥ 97 % at the default setting (thesis: 95.1 %), above the "
+        "Hungarian baseline in the hard setting, ≤ 20 ms per pair on this machine (thesis: 570 ms on a GPU).",
+        "",
+        "Pair rules: *either* — a pair is kept when at least one of its detections is classified "
+        "in-cluster (the gnn associator's default); *both* — both must be (the thesis's rule; "
+        "`in_cluster_only` of the Hungarian baseline); *all* — any class (the Hungarian baseline's "
+        "default). The gnn also drops pairs whose tag-frame centres are more than 30 mm apart (*no "
+        "gate*: without that); the Hungarian gate is 8 mm. As in the thesis only target-cluster "
+        "fruitlets are scored: precision over predicted pairs involving one, recall over true matches "
+        "between two, matching score per pair = share of the target fruitlets of both captures whose "
+        "partner (or none) is right, mean over pairs.",
+        "",
+        f"### At the default match threshold ({threshold})",
+        "",
+        "| setting | seeds | pairs | target fruitlets | matcher | rule | precision | recall | matching score | ms / pair |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for setting, e in r["settings"].items():
+        seeds = f"{e['seeds'][0]}–{e['seeds'][1]}"
+        head = f"| {setting} | {seeds} | {e['pairs']} | {e['target_fruitlets']} "
+        g = e["models"]["gnn"]
+        timing = (
+            f"{g['ms_median_1thread']:.1f} (1 thread; p90 {g['ms_p90_1thread']:.1f}), "
+            f"{g['ms_median_default_threads']:.1f} ({r['default_threads']} threads)"
+        )
+        for rule in RULES:
+            m = g["thresholds"][rule][threshold]
+            ms_text = _pct(m["matching_score"])
+            lines.append(
+                head + f"| gnn | {rule} | {_pct(m['precision'])} | {_pct(m['recall'])} | "
+                f"{'**' + ms_text + '**' if rule == 'either' else ms_text} | {timing if rule == 'either' else ''} |"
+            )
+        for rule in ("all", "both"):
+            h = e["hungarian"][rule]
+            lines.append(
+                head + f"| hungarian | {rule} | {_pct(h['precision'])} | {_pct(h['recall'])} | "
+                f"{_pct(h['matching_score'])} | {e['hungarian']['ms_median']:.2f} |"
+            )
+    lines += ["", "### Against the match threshold (thesis Fig. 5.15 left): gnn, rule *either*", ""]
+    header = "| setting | measure | " + " | ".join(str(t) for t in THRESHOLDS) + " |"
+    lines += [header, "|---|---|" + "---|" * len(THRESHOLDS)]
+    for setting, e in r["settings"].items():
+        by_t = e["models"]["gnn"]["thresholds"]["either"]
+        for key in ("precision", "recall", "matching_score"):
+            row = " | ".join(_pct(by_t[t][key]) for t in THRESHOLDS)
+            lines.append(f"| {setting} | {key.replace('_', ' ')} | {row} |")
+    lines += [
+        "",
+        "### Ablations (thesis Fig. 5.15 right): matching score against the threshold, rule *either*",
+        "",
+    ]
+    lines += [
+        "| setting | model | " + " | ".join(str(t) for t in THRESHOLDS) + " |",
+        "|---|---|" + "---|" * len(THRESHOLDS),
+    ]
+    for setting, e in r["settings"].items():
+        for name, m in e["models"].items():
+            row = " | ".join(_pct(m["thresholds"]["either"][t]["matching_score"]) for t in THRESHOLDS)
+            lines.append(f"| {setting} | {r['models'][name]} | {row} |")
+        for rule in ("all", "both"):
+            value = _pct(e["hungarian"][rule]["matching_score"])
+            lines.append(
+                f"| {setting} | Hungarian baseline, rule {rule} (no threshold) | "
+                + " | ".join(value for _ in THRESHOLDS)
+                + " |"
+            )
+    missing = [label for name, (label, _) in ABLATIONS.items() if name not in r["models"]]
+    if missing:
+        lines += ["", f"Not measured (no weights): {', '.join(missing)}."]
+    return "\n".join(lines) + "\n"
+
+
+def write_section(text: str, path: Path) -> None:
+    old = path.read_text(encoding="utf-8") if path.is_file() else "# Benchmarks\n"
+    block = f"{BEGIN}\n{text}\n{END}"
+    if BEGIN in old and END in old:
+        new = old[: old.index(BEGIN)] + block + old[old.index(END) + len(END) :]
+    else:
+        new = old.rstrip("\n") + "\n\n" + block + "\n"
+    path.write_text(new, encoding="utf-8")
+
+
+def main(argv: list[str] | None = None) -> int:
+    from smallcrop_pipelines.association import DEFAULT_MATCH_THRESHOLD, DEFAULT_WEIGHTS
+
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--weights", default=str(DEFAULT_WEIGHTS))
+    p.add_argument("--ablations", default=str(REPO / "out" / "association_ablations"))
+    p.add_argument("--train-ablations", action="store_true", help="train missing ablation weights first")
+    p.add_argument("--settings", nargs="+", default=list(SETTINGS), choices=list(SETTINGS))
+    p.add_argument("--seasons", type=int, default=2)
+    p.add_argument("--clusters", type=int, default=6)
+    p.add_argument("--width", type=int, default=1440)
+    p.add_argument("--height", type=int, default=1080)
+    p.add_argument("--threshold", type=float, default=DEFAULT_MATCH_THRESHOLD)
+    p.add_argument("--json", help="also write the raw results here")
+    p.add_argument(
+        "--detector",
+        nargs="+",
+        default=["truth"],
+        choices=["truth", "classical"],
+        help="detections: truth masks with a detector's faults, and/or the classical segmenter's",
+    )
+    p.add_argument(
+        "--classical-default-only",
+        action="store_true",
+        help="classical detections for the default setting only",
+    )
+    p.add_argument(
+        "--training-cache", help="training-set cache for --train-ablations (default: under --ablations)"
+    )
+    p.add_argument("--cache", help="keep the rendered evaluation captures here (pickles; for development)")
+    p.add_argument("--write", action="store_true", help="replace the association section of BENCHMARKS.md")
+    args = p.parse_args(argv)
+
+    def log(msg: str) -> None:
+        print(msg, file=sys.stderr, flush=True)
+
+    if args.threshold not in THRESHOLDS:
+        raise SystemExit(f"--threshold must be one of {THRESHOLDS}")
+    if args.train_ablations:
+        train_ablations(Path(args.ablations), log, args.training_cache)
+    result = run(args, log)
+    text = format_result(result, args.threshold)
+    print(text)
+    if args.json:
+        Path(args.json).write_text(json.dumps(result, indent=1, default=str), encoding="utf-8")
+    if args.write:
+        write_section(text, REPO / "BENCHMARKS.md")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

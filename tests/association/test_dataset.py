@@ -1,0 +1,107 @@
+"""Training data pieces: truth partners, the block-matcher faults, records on disk, simulator levels,
+and the node features of a rendered capture."""
+
+import numpy as np
+import pytest
+
+from smallcrop_pipelines.association.dataset import (
+    HARD_LEVELS,
+    DetectionNoise,
+    load_records,
+    noisy_disparity,
+    record_from_labelled,
+    save_records,
+    sim_levels,
+    training_pairs,
+    truth_partners,
+)
+from smallcrop_pipelines.association.features import Augment, observation_nodes
+from smallcrop_pipelines.association.gnn import GNNConfig
+from smallcrop_pipelines.capture.rig import StereoRig
+
+
+def test_truth_partners_cover_target_fruitlets_only():
+    fruit_a, target_a = np.array([5, 6, 7, 8]), np.array([True, True, False, True])
+    fruit_b, target_b = np.array([7, 6, 9, 5]), np.array([False, True, True, True])
+    matches, ua, ub = truth_partners(fruit_a, target_a, fruit_b, target_b)
+    assert matches == [(0, 3), (1, 1)] and ua == [3] and ub == [2]
+
+
+def test_noisy_disparity_has_noise_holes_at_edges_and_stays_close():
+    rig = StereoRig(320, 240, 300.0, 300.0, 160.0, 120.0, 160.0, 0.06)
+    depth = np.full((240, 320), 0.3, dtype=np.float32)
+    depth[80:160, 100:200] = 0.2  # a near box: depth edges
+    disp = noisy_disparity(depth, rig, np.random.default_rng(0), DetectionNoise(blotch_fraction=(0.05, 0.05)))
+    truth = 300.0 * 0.06 / depth
+    ok = np.isfinite(disp)
+    assert 0.8 < ok.mean() < 0.97
+    assert not ok[80, 150] and not ok[120, 100]  # the edge band
+    assert np.median(np.abs(disp[ok] - truth[ok])) < 0.1
+
+
+def test_sim_levels_set_and_restore_the_simulator_constants():
+    from smallcrop_pipelines.sim import season
+
+    before = season.FRUIT_MOVE_STD_M
+    with sim_levels(HARD_LEVELS):
+        assert season.FRUIT_MOVE_STD_M == HARD_LEVELS.fruit_move_std_m
+        assert season.P_ABSCISE == HARD_LEVELS.p_abscise
+    assert season.FRUIT_MOVE_STD_M == before
+
+
+def test_records_round_trip_and_give_the_features_of_the_full_capture(labelled_captures, tmp_path):
+    cfg = GNNConfig()
+    recs = [record_from_labelled(lab, "4242") for lab in labelled_captures]
+    save_records(tmp_path / "s.npz", recs, {"seed": 4242})
+    back, meta = load_records(tmp_path / "s.npz")
+    assert meta == {"seed": 4242} and training_pairs(back) == [(0, 1)]
+    for lab, rec in zip(labelled_captures, back, strict=True):
+        full = observation_nodes(lab.obs, config=cfg)
+        cropped = rec.nodes(cfg)
+        np.testing.assert_array_equal(full.detection, cropped.detection)
+        # the record keeps the masks as one label map: where two (dilated) masks overlap, one loses
+        # the shared pixels; everything else is the same
+        np.testing.assert_allclose(full.positional[:, [0, 2, 3]], cropped.positional[:, [0, 2, 3]], atol=1e-4)
+        assert np.abs(full.positional[:, 1] - cropped.positional[:, 1]).mean() < 2e-3
+        np.testing.assert_allclose(full.visual, cropped.visual, atol=1e-5)
+        np.testing.assert_allclose(full.centre, cropped.centre, atol=1e-5)
+
+
+def test_features_are_normalised_by_the_tag_and_flip_mirrors_x(labelled_captures):
+    cfg = GNNConfig()
+    obs = labelled_captures[0].obs
+    nodes = observation_nodes(obs, config=cfg)
+    assert nodes.visual.shape == (len(obs.detections) + 1, 3, 32, 32)
+    assert nodes.positional.shape == (len(obs.detections) + 1, 4, 64, 64)
+    assert nodes.tag.tolist() == [1.0] + [0.0] * len(obs.detections)
+    tag_xy = nodes.positional[0, 2:].mean(axis=(1, 2))
+    assert np.all(np.abs(tag_xy) < 0.05)  # the tag sits at the origin of its own frame
+    flipped = observation_nodes(obs, config=cfg, augment=Augment(flip=True))
+    np.testing.assert_allclose(flipped.positional[:, 2], -nodes.positional[:, 2, :, ::-1], atol=1e-6)
+    np.testing.assert_allclose(flipped.positional[:, 3], nodes.positional[:, 3, :, ::-1], atol=1e-6)
+    np.testing.assert_allclose(flipped.centre[:, 0], -nodes.centre[:, 0])
+
+
+@pytest.mark.parametrize("missing", ["image"])
+def test_observation_without_pixels_is_refused(labelled_captures, missing):
+    import dataclasses
+
+    obs = dataclasses.replace(labelled_captures[0].obs, **{missing: None})
+    with pytest.raises(ValueError, match="needs the capture's image"):
+        observation_nodes(obs, config=GNNConfig())
+
+
+def test_a_capture_without_detections_still_makes_a_training_pair(labelled_captures):
+    import dataclasses
+
+    from smallcrop_pipelines.association.dataset import LabelledCapture
+    from smallcrop_pipelines.association.train import TrainConfig, make_sample
+
+    lab = labelled_captures[0]
+    empty_obs = dataclasses.replace(lab.obs, detections=[], centres_tag_m=np.zeros((0, 3)))
+    empty = record_from_labelled(LabelledCapture(empty_obs, np.zeros(0, np.int64), np.zeros(0, bool)), "x")
+    other = record_from_labelled(labelled_captures[1], "x")
+    for rng in (None, np.random.default_rng(0)):
+        s = make_sample(empty, other, GNNConfig(), TrainConfig(), rng)
+        assert len(s.a) == 1 and s.labels.matches == () and s.labels.unmatched_a == ()
+        assert len(s.labels.unmatched_b) == int(s.target_b.sum())

@@ -1,0 +1,139 @@
+"""The network's pieces on random inputs: Sinkhorn marginals (eq. 5.10), permutation
+equivariance, the loss (eq. 5.11), mutual-best matching, and that a few steps lower the loss."""
+
+import numpy as np
+import pytest
+import torch
+
+from smallcrop_pipelines.association.gnn import (
+    AttentionalAssociationNet,
+    GNNConfig,
+    NodeBatch,
+    PairLabels,
+    assignment_loss,
+    log_sinkhorn,
+    mutual_matches,
+)
+
+SMALL = GNNConfig(dim=32, heads=4, layers=4, visual_size=16, positional_size=32, sinkhorn_iters=100)
+
+
+def random_nodes(n: int, seed: int, cfg: GNNConfig = SMALL, tag: bool = True) -> NodeBatch:
+    g = torch.Generator().manual_seed(seed)
+    flags = torch.zeros(1, n)
+    if tag and n:
+        flags[0, 0] = 1.0
+    return NodeBatch(
+        visual=torch.rand(1, n, 3, cfg.visual_size, cfg.visual_size, generator=g),
+        positional=torch.randn(1, n, 4, cfg.positional_size, cfg.positional_size, generator=g),
+        score=torch.rand(1, n, generator=g),
+        tag=flags,
+        centre=torch.randn(1, n, 4, generator=g),
+        mask=torch.ones(1, n, dtype=torch.bool),
+    )
+
+
+@pytest.mark.parametrize("m,n", [(5, 7), (1, 1), (6, 2)])
+def test_sinkhorn_marginals_hold_on_random_scores(m, n):
+    torch.manual_seed(m * 10 + n)
+    scores = torch.randn(3, m, n) * 3
+    log_p = log_sinkhorn(scores, torch.tensor(0.7), iters=200)
+    p = log_p.exp()
+    rows, cols = p.sum(dim=2), p.sum(dim=1)
+    expected_rows = torch.cat([torch.ones(m), torch.tensor([float(n)])])  # P̄ 1 = [1_M, N]
+    expected_cols = torch.cat([torch.ones(n), torch.tensor([float(m)])])  # P̄ᵀ 1 = [1_N, M]
+    assert torch.allclose(rows, expected_rows.expand_as(rows), atol=1e-3)
+    assert torch.allclose(cols, expected_cols.expand_as(cols), atol=1e-3)
+
+
+def test_sinkhorn_with_padding_equals_unpadded():
+    torch.manual_seed(1)
+    s = torch.randn(1, 4, 3)
+    ref = log_sinkhorn(s, torch.tensor(1.0), iters=50)
+    padded = torch.zeros(1, 6, 5)
+    padded[0, :4, :3] = s[0]
+    ma = torch.tensor([[True] * 4 + [False] * 2])
+    mb = torch.tensor([[True] * 3 + [False] * 2])
+    out = log_sinkhorn(padded, torch.tensor(1.0), iters=50, mask_a=ma, mask_b=mb)
+    assert torch.allclose(out[0, :4, :3], ref[0, :4, :3], atol=1e-4)
+    assert torch.allclose(out[0, :4, -1], ref[0, :4, -1], atol=1e-4)
+    assert torch.allclose(out[0, -1, :3], ref[0, -1, :3], atol=1e-4)
+    assert out[0, 4:6, :].exp().max() < 1e-6 and out[0, :, 3:5].exp().max() < 1e-6  # padding: no mass
+
+
+def test_permuting_input_nodes_permutes_the_assignment():
+    torch.manual_seed(0)
+    model = AttentionalAssociationNet(SMALL).eval()
+    a, b = random_nodes(6, 1), random_nodes(5, 2)
+    perm_a, perm_b = torch.tensor([3, 0, 5, 1, 4, 2]), torch.tensor([4, 2, 0, 3, 1])
+
+    def permuted(x: NodeBatch, perm: torch.Tensor) -> NodeBatch:
+        return NodeBatch(
+            x.visual[:, perm],
+            x.positional[:, perm],
+            x.score[:, perm],
+            x.tag[:, perm],
+            x.centre[:, perm],
+            x.mask,
+        )
+
+    with torch.no_grad():
+        ref = model(a, b)[0]
+        out = model(permuted(a, perm_a), permuted(b, perm_b))[0]
+    assert torch.allclose(out[:-1, :-1], ref[:-1, :-1][perm_a][:, perm_b], atol=1e-4)
+    assert torch.allclose(out[:-1, -1], ref[:-1, -1][perm_a], atol=1e-4)
+    assert torch.allclose(out[-1, :-1], ref[-1, :-1][perm_b], atol=1e-4)
+
+
+def test_against_an_empty_capture_every_fruitlet_goes_to_the_dustbin():
+    model = AttentionalAssociationNet(SMALL).eval()
+    a = random_nodes(5, 3)
+    for b in (random_nodes(1, 4), random_nodes(0, 5, tag=False)):  # tag only; nothing at all
+        with torch.no_grad():
+            p = model(a, b)[0].exp()
+        fruit = a.tag[0] < 0.5
+        assert torch.allclose(p[:-1][fruit, -1], torch.ones(int(fruit.sum())), atol=1e-4)
+        assert mutual_matches(p.log(), 0.0, rows=fruit) == []
+
+
+def test_loss_is_eq_5_11_over_labelled_nodes_only():
+    log_p = torch.log(torch.full((1, 4, 3), 0.5))
+    log_p[0, 0, 0] = np.log(0.25)
+    labels = [PairLabels(matches=((0, 0),), unmatched_a=(1,), unmatched_b=(1,))]
+    loss = assignment_loss(log_p, labels)
+    expected = -(np.log(0.25) + np.log(0.5) + np.log(0.5)) / 3
+    assert float(loss) == pytest.approx(expected)
+    assert float(assignment_loss(log_p, [PairLabels((), (), ())])) == 0.0
+
+
+def test_mutual_best_with_threshold():
+    p = torch.tensor([[0.8, 0.1, 0.1], [0.6, 0.3, 0.1], [0.05, 0.05, 0.9]])
+    log_p = torch.log(p)
+    assert mutual_matches(log_p, 0.2) == [(0, 0, pytest.approx(0.8))]  # row 1's best is taken by row 0
+    assert mutual_matches(log_p, 0.9) == []
+
+
+def test_a_few_steps_on_a_tiny_set_lower_the_loss():
+    torch.manual_seed(0)
+    model = AttentionalAssociationNet(SMALL)
+    a = random_nodes(5, 10)
+    # B = A's nodes shuffled, the last fruitlet of A missing: node k of B is node order[k] of A
+    order = torch.tensor([0, 3, 1, 2])
+    b = NodeBatch(
+        a.visual[:, order],
+        a.positional[:, order],
+        a.score[:, order],
+        a.tag[:, order],
+        a.centre[:, order],
+        torch.ones(1, 4, dtype=torch.bool),
+    )
+    labels = [PairLabels(matches=((1, 2), (2, 3), (3, 1)), unmatched_a=(4,), unmatched_b=())]
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    losses = []
+    for _ in range(15):
+        loss = assignment_loss(model(a, b), labels)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss.detach()))
+    assert losses[-1] < 0.5 * losses[0]
