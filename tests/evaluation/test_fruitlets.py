@@ -19,18 +19,7 @@ DISP = 300.0
 
 
 def _truth(rows):
-    cols = [
-        "day",
-        "capture",
-        "fruit_id",
-        "tag_id",
-        "in_cluster",
-        "u_px",
-        "v_px",
-        "diameter_mm",
-        "visible_fraction",
-    ]
-    return pd.DataFrame(rows, columns=cols)
+    return pd.DataFrame(rows, columns=list(ev.TRUTH_COLUMNS))
 
 
 def _sizes(rows):
