@@ -19,8 +19,8 @@ and scored as in the thesis, over the target-cluster fruitlets: precision and re
 predicted matches, and the matching score — per pair, the share of the target-cluster fruitlets
 of both captures whose association (their partner, or none when their fruit is not in the other
 capture) is correct; averaged over pairs — against the match threshold (Fig. 5.15 left). Also the
-milliseconds per pair on the CPU (features of both captures, the network, the matching; one torch
-thread and torch's default). ``--detector classical`` runs the classical segmenter instead of the
+milliseconds per pair on the CPU (features of both captures, the network, the matching; best of
+three per pair, median over pairs; one torch thread — the matcher's default — and torch's default). ``--detector classical`` runs the classical segmenter instead of the
 truth masks (slower: ~1 s per capture). With ``--write`` the results replace the association
 section of ``BENCHMARKS.md``.
 """
@@ -30,6 +30,7 @@ from __future__ import annotations
 import argparse
 import datetime as dt
 import json
+import os
 import statistics
 import sys
 import time
@@ -126,10 +127,13 @@ def evaluate_gnn(matcher, caps, pairs) -> tuple[dict[str, dict[float, dict[str, 
     ms = []
     for a, b in pairs:
         ca, cb = caps[a], caps[b]
-        matcher._nodes.clear()
-        start = time.perf_counter()
-        matcher.match(ca.obs, cb.obs)
-        ms.append((time.perf_counter() - start) * 1000)
+        best = float("inf")
+        for _ in range(3):  # best of 3: the machine is shared
+            matcher._nodes.clear()
+            start = time.perf_counter()
+            matcher.match(ca.obs, cb.obs)
+            best = min(best, (time.perf_counter() - start) * 1000)
+        ms.append(best)
         log_p, na, nb = matcher.log_assignment(ca.obs, cb.obs)
         for t in THRESHOLDS:
             for rule, (kept, gate) in RULES.items():
@@ -229,6 +233,7 @@ def run(args, log) -> dict:
         "settings": {},
     }
     default_threads = torch.get_num_threads()
+    result["load_before"] = round(os.getloadavg()[0], 2)
     runs = [(s, d) for d in args.detector for s in args.settings]
     if args.classical_default_only:
         runs = [(s, d) for s, d in runs if d == "truth" or s == "default"]
@@ -249,19 +254,20 @@ def run(args, log) -> dict:
         h, h_ms = evaluate_hungarian(caps, pairs)
         entry["hungarian"] = {**h, "ms_median": statistics.median(h_ms)}
         for name, matcher in matchers.items():
-            torch.set_num_threads(1)
+            matcher.threads = 1
             metrics, ms1 = evaluate_gnn(matcher, caps, pairs)
             entry["models"][name] = {"thresholds": metrics, "ms_median_1thread": statistics.median(ms1)}
             if name == "gnn":
-                torch.set_num_threads(default_threads)
+                matcher.threads = None  # torch's default
                 _, ms2 = evaluate_gnn(matcher, caps, pairs)
+                matcher.threads = 1
                 entry["models"][name]["ms_median_default_threads"] = statistics.median(ms2)
                 entry["models"][name]["ms_p90_1thread"] = sorted(ms1)[int(0.9 * (len(ms1) - 1))]
             log(f"{setting}, {detector}: {name} done")
-        torch.set_num_threads(default_threads)
         label = setting if detector == "truth" else f"{setting}, {detector} detections"
         result["settings"][label] = entry
     result["default_threads"] = default_threads
+    result["load_after"] = round(os.getloadavg()[0], 2)
     result["default_weights_is_shipped"] = weights.resolve() == Path(DEFAULT_WEIGHTS).resolve()
     return result
 
@@ -274,7 +280,8 @@ def format_result(r: dict, threshold: float) -> str:
     lines = [
         "## Association (`benchmarks/association.py`)",
         "",
-        f"Machine: {r['machine']}, torch {r['torch']}. Date: {r['date']}.",
+        f"Machine: {r['machine']}, torch {r['torch']}. Date: {r['date']}. Load average (1 min) before / "
+        f"after the run: {r['load_before']} / {r['load_after']} (the machine is shared; timings move with it).",
         f"Weights: `{r['weights']}` (sha256 `{r['sha256'][:16]}…`). Captures rendered at "
         f"{r['size'][0]}×{r['size'][1]}; per setting {r['seasons']} seasons × {r['clusters']} clusters × 4 days "
         "(seeds never used for training); every pair of days of a tag. Disparity: the pipeline's default "
@@ -303,7 +310,7 @@ def format_result(r: dict, threshold: float) -> str:
         head = f"| {setting} | {seeds} | {e['pairs']} | {e['target_fruitlets']} "
         g = e["models"]["gnn"]
         timing = (
-            f"{g['ms_median_1thread']:.1f} (1 thread; p90 {g['ms_p90_1thread']:.1f}), "
+            f"{g['ms_median_1thread']:.1f} (1 thread, the default; p90 {g['ms_p90_1thread']:.1f}), "
             f"{g['ms_median_default_threads']:.1f} ({r['default_threads']} threads)"
         )
         for rule in RULES:

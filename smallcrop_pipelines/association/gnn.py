@@ -52,7 +52,8 @@ class GNNConfig:
             zeroed, the feature size stays).
         simple_positional: ablation ii: disparity and segmentation channels zeroed (x, y kept).
         centre_encoder: add an MLP encoding of the node's tag-frame 3-D centre (not in the thesis;
-            on by default: it lifts the validation matching score from ~87 % to ~96 %).
+            on by default: without it the benchmark's matching score drops from 95.8 % to 87.2 %
+            at the default setting and from 87.4 % to 62.1 % in the hard one, BENCHMARKS.md).
     """
 
     dim: int = 64

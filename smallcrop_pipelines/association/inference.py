@@ -86,7 +86,13 @@ class GNNMatcher:
         device: str = "cpu",
         info: dict | None = None,
         sha256: str | None = None,
+        threads: int | None = 1,
     ) -> None:
+        """Args:
+        threads: torch CPU threads for one forward pass (None: torch's setting). The graphs are
+            tiny: one thread is the fastest, and on a shared machine extra threads mostly wait
+            (measured: ~15 ms per pair with one thread, 10–30× more with two under load).
+        """
         self.device = resolve_device(device)
         self.model = model.eval().to(self.device)
         self.threshold = float(threshold)
@@ -94,6 +100,7 @@ class GNNMatcher:
             raise ValueError(f"rule must be one of {PAIR_RULES} (got {rule!r})")
         self.rule = rule
         self.gate_m = float(gate_m)
+        self.threads = threads
         self.info = info or {}
         self.sha256 = sha256
         self._nodes: weakref.WeakKeyDictionary[CaptureObservation, NodeArrays] = weakref.WeakKeyDictionary()
@@ -122,8 +129,14 @@ class GNNMatcher:
     ) -> tuple[np.ndarray, NodeArrays, NodeArrays]:
         """``log P̄`` ((M + 1) × (N + 1), dustbins last) over the two captures' nodes, and the nodes."""
         na, nb = self.nodes(previous), self.nodes(current)
-        with torch.inference_mode():
-            log_p = self.model(collate([na], self.device), collate([nb], self.device))[0]
+        saved = torch.get_num_threads()
+        if self.threads and self.device.type == "cpu":
+            torch.set_num_threads(self.threads)
+        try:
+            with torch.inference_mode():
+                log_p = self.model(collate([na], self.device), collate([nb], self.device))[0]
+        finally:
+            torch.set_num_threads(saved)
         m, n = len(na), len(nb)
         out = np.empty((m + 1, n + 1), dtype=np.float64)
         lp = log_p.double().cpu().numpy()
