@@ -4,7 +4,9 @@ Run ``.venv/bin/python benchmarks/association.py [--detector truth classical] [-
 simulated fruitlet seasons whose seeds were never used for training (9000… for the simulator's
 default wind, falls and occlusion; 9100… for the harder setting of
 :data:`~smallcrop_pipelines.association.dataset.HARD_LEVELS`), rendered at the production
-resolution (1440×1080) with the pipeline's SGBM disparity and tag-frame centres, every pair of
+resolution (1440×1080) with the pipeline's SGBM disparity and tag-frame centres (the median 3-D
+point of each mask's valid disparities,
+:func:`~smallcrop_pipelines.fruitlets.centres.fruit_centre_camera`), every pair of
 captures of one tag on different days is matched by
 
 * ``gnn`` — the shipped weights (``assets/association/association_gnn.pt``),
@@ -53,11 +55,13 @@ ABLATIONS = {
 SETTINGS = {"default": 9000, "hard": 9100}
 #: Pair rules of the gnn: (the matcher's rule, centre gate in m; 0: none).
 RULES = {
+    "all": ("all", 0.03),
     "either": ("either", 0.03),
     "both": ("both", 0.03),
-    "all": ("all", 0.03),
-    "either, no gate": ("either", 0.0),
+    "all, no gate": ("all", 0.0),
 }
+#: The gnn associator's default rule (bold in the tables; the threshold and ablation tables use it).
+DEFAULT_RULE = "all"
 
 
 def labelled_set(
@@ -285,16 +289,17 @@ def format_result(r: dict, threshold: float) -> str:
         f"Weights: `{r['weights']}` (sha256 `{r['sha256'][:16]}…`). Captures rendered at "
         f"{r['size'][0]}×{r['size'][1]}; per setting {r['seasons']} seasons × {r['clusters']} clusters × 4 days "
         "(seeds never used for training); every pair of days of a tag. Disparity: the pipeline's default "
-        "SGBM on the rendered pair; fruit centres in the tag frame as `fruitlet_sizes` computes them. "
+        "SGBM on the rendered pair; tag pose by `tag_pose_from_stereo` (robust plane); fruit centres in the "
+        "tag frame: the median 3-D point of each mask's valid disparities "
+        "(`smallcrop_pipelines.fruitlets.centres.fruit_centre_camera`). "
         "Detections: the truth masks with a detector's faults (misses, ±1 px masks, 3 % wrong classes), "
         "or, in the rows marked so, the classical segmenter's (labelled with the fruit they cover).",
         "Targets (issue 4): matching score ≥ 97 % at the default setting (thesis: 95.1 %), above the "
         "Hungarian baseline in the hard setting, ≤ 20 ms per pair on this machine (thesis: 570 ms on a GPU).",
         "",
-        "Pair rules: *either* — a pair is kept when at least one of its detections is classified "
-        "in-cluster (the gnn associator's default); *both* — both must be (the thesis's rule; "
-        "`in_cluster_only` of the Hungarian baseline); *all* — any class (the Hungarian baseline's "
-        "default). The gnn also drops pairs whose tag-frame centres are more than 30 mm apart (*no "
+        "Pair rules: *all* — any class (the gnn associator's and the Hungarian baseline's default); "
+        "*either* — a pair is kept when at least one of its detections is classified in-cluster; "
+        "*both* — both must be (the thesis's rule; `in_cluster_only` of the Hungarian baseline). The gnn also drops pairs whose tag-frame centres are more than 30 mm apart (*no "
         "gate*: without that); the Hungarian gate is 8 mm. As in the thesis only target-cluster "
         "fruitlets are scored: precision over predicted pairs involving one, recall over true matches "
         "between two, matching score per pair = share of the target fruitlets of both captures whose "
@@ -318,7 +323,7 @@ def format_result(r: dict, threshold: float) -> str:
             ms_text = _pct(m["matching_score"])
             lines.append(
                 head + f"| gnn | {rule} | {_pct(m['precision'])} | {_pct(m['recall'])} | "
-                f"{'**' + ms_text + '**' if rule == 'either' else ms_text} | {timing if rule == 'either' else ''} |"
+                f"{'**' + ms_text + '**' if rule == DEFAULT_RULE else ms_text} | {timing if rule == DEFAULT_RULE else ''} |"
             )
         for rule in ("all", "both"):
             h = e["hungarian"][rule]
@@ -326,17 +331,17 @@ def format_result(r: dict, threshold: float) -> str:
                 head + f"| hungarian | {rule} | {_pct(h['precision'])} | {_pct(h['recall'])} | "
                 f"{_pct(h['matching_score'])} | {e['hungarian']['ms_median']:.2f} |"
             )
-    lines += ["", "### Against the match threshold (thesis Fig. 5.15 left): gnn, rule *either*", ""]
+    lines += ["", f"### Against the match threshold (thesis Fig. 5.15 left): gnn, rule *{DEFAULT_RULE}*", ""]
     header = "| setting | measure | " + " | ".join(str(t) for t in THRESHOLDS) + " |"
     lines += [header, "|---|---|" + "---|" * len(THRESHOLDS)]
     for setting, e in r["settings"].items():
-        by_t = e["models"]["gnn"]["thresholds"]["either"]
+        by_t = e["models"]["gnn"]["thresholds"][DEFAULT_RULE]
         for key in ("precision", "recall", "matching_score"):
             row = " | ".join(_pct(by_t[t][key]) for t in THRESHOLDS)
             lines.append(f"| {setting} | {key.replace('_', ' ')} | {row} |")
     lines += [
         "",
-        "### Ablations (thesis Fig. 5.15 right): matching score against the threshold, rule *either*",
+        f"### Ablations (thesis Fig. 5.15 right): matching score against the threshold, rule *{DEFAULT_RULE}*",
         "",
     ]
     lines += [
@@ -345,7 +350,7 @@ def format_result(r: dict, threshold: float) -> str:
     ]
     for setting, e in r["settings"].items():
         for name, m in e["models"].items():
-            row = " | ".join(_pct(m["thresholds"]["either"][t]["matching_score"]) for t in THRESHOLDS)
+            row = " | ".join(_pct(m["thresholds"][DEFAULT_RULE][t]["matching_score"]) for t in THRESHOLDS)
             lines.append(f"| {setting} | {r['models'][name]} | {row} |")
         for rule in ("all", "both"):
             value = _pct(e["hungarian"][rule]["matching_score"])

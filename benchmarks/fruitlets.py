@@ -185,7 +185,7 @@ def runtime_table(steps: dict[str, list[float]], n_captures: int) -> str:
 
 
 def report(result, days: list[dt.date], timing: dict[str, float], steps: dict[str, list[float]]) -> str:
-    from smallcrop_pipelines.evaluation.fruitlets import TARGET_MIN_VISIBLE
+    from smallcrop_pipelines.evaluation.fruitlets import BUDGET_STEPS, TARGET_MIN_VISIBLE
 
     labels = day_labels(days)
     thesis_labels = list(THESIS_5_1)
@@ -374,6 +374,28 @@ def report(result, days: list[dt.date], timing: dict[str, float], steps: dict[st
         f"{THESIS_5_3[4]} % (Table 5.3, fruit ids by hand); end to end (FGMP, Table 5.5) MFG {THESIS_5_5[1]} mm, "
         f"AP {THESIS_5_5[3]} % vs {THESIS_5_5[4]} %.\n"
     )
+    budget = getattr(result, "budget", None)
+    if budget is not None and len(budget):
+        out.append(
+            "Where the abscise-percent gap comes from (Greene's model on: every in-cluster fruit with true "
+            "sizes; only the fruit the pipeline detected and tracked correctly on both days, true sizes; "
+            "the same detections with the pipeline's sizes; the pipeline):\n"
+        )
+        rows = []
+        for b in budget.itertuples(index=False):
+            pair = f"{labels.get(b.start_day, b.start_day)}–{labels.get(b.end_day, b.end_day)}".replace(
+                "Day ", ""
+            )
+            rows.append(
+                [f"Day {pair}"]
+                + [f"{getattr(b, f'{step}_ap'):.1f} ({getattr(b, f'{step}_n'):.0f})" for step in BUDGET_STEPS]
+            )
+        out.append(
+            md_table(
+                ["days", "truth AP % (n)", "tracked, true sizes", "tracked, vision sizes", "pipeline"], rows
+            )
+            + "\n"
+        )
 
     out.append("### Association (tracks across days)\n")
     out.append(
@@ -499,6 +521,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--seed", type=int, default=DEFAULT_SEED)
     parser.add_argument("--out", type=Path, default=None, help="work folder (default: a temporary one)")
+    parser.add_argument(
+        "--batch-size", type=int, default=None, help="captures per Dagster run (default: the runner's)"
+    )
     parser.add_argument("--write", action="store_true", help="update BENCHMARKS.md")
     parser.add_argument(
         "--evaluate-only", action="store_true", help="evaluate DIR as it is (no simulation or run)"
@@ -538,7 +563,8 @@ def run(work: Path, args) -> int:
             flush=True,
         )
         t0 = time.perf_counter()
-        result = run_fruitlets(root, out, progress=lambda message: None)
+        batch = {} if args.batch_size is None else {"batch_size": args.batch_size}
+        result = run_fruitlets(root, out, progress=lambda message: None, **batch)
         timing["pipeline_s"] = time.perf_counter() - t0
         summary, season = result if isinstance(result, tuple) else (result, None)
         failed = list(getattr(summary, "failed", []) or [])

@@ -85,6 +85,13 @@ def _parser() -> argparse.ArgumentParser:
         p = run_sub.add_parser(name)
         p.add_argument("--captures", required=True)
         p.add_argument("--out", required=True)
+    for p in (stereo, run_sub.choices["fruitlets"]):
+        p.add_argument(
+            "--batch-size",
+            type=int,
+            default=None,
+            help="most captures per Dagster run (default: SMALLCROP_BATCH_SIZE or 16; 1: a run per capture)",
+        )
     nbv = run_sub.add_parser("nbv")
     nbv.add_argument("--scene", required=True)
     nbv.add_argument("--out", required=True)
@@ -192,6 +199,14 @@ def _print_summary(summary, out: Path) -> int:
     return 0
 
 
+def _batch(args: argparse.Namespace) -> dict[str, int]:
+    if args.batch_size is None:
+        return {}
+    if args.batch_size < 1:
+        raise CommandError(f"--batch-size must be >= 1 (got {args.batch_size})")
+    return {"batch_size": args.batch_size}
+
+
 def cmd_run_stereo(args: argparse.Namespace) -> int:
     import dagster as dg
 
@@ -199,7 +214,11 @@ def cmd_run_stereo(args: argparse.Namespace) -> int:
 
     extra = [dg.AssetKey("point_clouds")] if args.points else []
     summary = run_captures(
-        args.captures, args.out, extra_assets=extra, env=os.environ.get("SMALLCROP_ENV", "local")
+        args.captures,
+        args.out,
+        extra_assets=extra,
+        env=os.environ.get("SMALLCROP_ENV", "local"),
+        **_batch(args),
     )
     return _print_summary(summary, Path(args.out))
 
@@ -207,7 +226,9 @@ def cmd_run_stereo(args: argparse.Namespace) -> int:
 def cmd_run_fruitlets(args: argparse.Namespace) -> int:
     from smallcrop_pipelines.runner import failure_reason, run_fruitlets
 
-    summary, season = run_fruitlets(args.captures, args.out, env=os.environ.get("SMALLCROP_ENV", "local"))
+    summary, season = run_fruitlets(
+        args.captures, args.out, env=os.environ.get("SMALLCROP_ENV", "local"), **_batch(args)
+    )
     status = _print_summary(summary, Path(args.out))
     if not season.success:
         raise CommandError(f"run fruitlets: season: {failure_reason(season)}")

@@ -20,7 +20,7 @@ import dagster as dg
 import yaml
 
 from smallcrop_pipelines.assets.association import ASSOCIATION_ASSETS
-from smallcrop_pipelines.assets.captures import CAPTURES, build_capture_sensor
+from smallcrop_pipelines.assets.captures import build_capture_failure_sensor, build_capture_sensor
 from smallcrop_pipelines.assets.fruitlets import FRUITLET_ASSETS, FRUITLET_CAPTURE_ASSETS, fruitlet_tracks
 from smallcrop_pipelines.assets.growth import GROWTH_ASSETS, fruitlet_growth, growth_summary
 from smallcrop_pipelines.assets.report import REPORT_ASSETS, REPORT_JOB_ASSETS, build_report_schedule
@@ -51,7 +51,6 @@ CAMERA_KINDS = {"replay": ReplayStereoCamera}
 stereo_job = dg.define_asset_job(
     name="stereo",
     selection=dg.AssetSelection.assets(rectified_frames, disparities, stereo_frames, frame_poses),
-    partitions_def=CAPTURES,
     description="Per capture: rectified pair, disparity, the stereo_frames row and the frame pose.",
 )
 
@@ -60,7 +59,6 @@ capture_job = dg.define_asset_job(
     selection=dg.AssetSelection.assets(
         rectified_frames, disparities, stereo_frames, frame_poses, *FRUITLET_CAPTURE_ASSETS
     ),
-    partitions_def=CAPTURES,
     description="Per capture, everything its layout section needs: the stereo stage, then (fruitlets/) tags, masks, sizes.",
 )
 
@@ -141,7 +139,7 @@ def build_definitions(
         ],
         jobs=[stereo_job, capture_job, season_job, growth_job, report_job],
         schedules=[build_report_schedule(report_job)],
-        sensors=[build_capture_sensor(capture_job)],
+        sensors=[build_capture_sensor(capture_job), build_capture_failure_sensor(capture_job)],
         resources=build_resources(captures, out, env),
     )
 

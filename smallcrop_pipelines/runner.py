@@ -1,8 +1,10 @@
 """Running pipelines through Dagster from the command line, against an instance kept in ``OUT/``.
 
 Every ``smallcrop run`` materialises assets with the same definitions the UI loads, against the
-Dagster instance in ``OUT/.dagster`` (runs, logs and metadata show in ``smallcrop ui``). Each
-capture is its own run, so one bad capture fails alone and the others go on.
+Dagster instance in ``OUT/.dagster`` (runs, logs and metadata show in ``smallcrop ui``).
+Consecutive captures that need the same assets share a run (a batch,
+:func:`~smallcrop_pipelines.assets.captures.batch_runs`); a batch in which a capture fails is
+re-run capture by capture, so one bad capture fails alone and the others go on.
 """
 
 from __future__ import annotations
@@ -17,7 +19,18 @@ from pathlib import Path
 import dagster as dg
 import yaml
 
-from smallcrop_pipelines.assets.captures import CAPTURES, STEREO_SECTIONS, CapturePlan, plan_capture_runs
+from smallcrop_pipelines.assets.captures import (
+    CAPTURES,
+    DEFAULT_BATCH_SIZE,
+    STEREO_SECTIONS,
+    CapturePlan,
+    PlannedBatch,
+    PlannedRun,
+    batch_runs,
+    failed_capture_row,
+    plan_capture_runs,
+    step_failure_reason,
+)
 
 log = logging.getLogger("smallcrop")
 
@@ -130,20 +143,7 @@ class RunSummary:
 
 def failure_reason(result: dg.ExecuteInProcessResult) -> str:
     """The one-line reason a run failed: the innermost error message of its first failed step."""
-    for event in result.all_events:
-        if event.is_step_failure and event.step_failure_data is not None:
-            error = event.step_failure_data.error
-            while error is not None and error.cause is not None:
-                error = error.cause
-            if error is not None:
-                message = error.message.strip()
-                prefix = f"{error.cls_name}: "
-                if error.cls_name and message.startswith(prefix):
-                    message = message[len(prefix) :]
-                elif error.cls_name and f".{prefix}" in message.splitlines()[0]:
-                    message = message.split(f".{prefix}", 1)[1]
-                return f"{event.step_key}: {message.splitlines()[-1] if message else error.cls_name}"
-    return "run failed (see the Dagster UI for the log)"
+    return step_failure_reason(result.all_events)
 
 
 def run_captures(
@@ -154,6 +154,7 @@ def run_captures(
     env: str = "local",
     extra_assets: Iterable[dg.AssetKey] = (),
     section_assets: dict[str, tuple[dg.AssetKey, ...]] | None = None,
+    batch_size: int = DEFAULT_BATCH_SIZE,
     progress: Callable[[str], None] = print,
 ) -> RunSummary:
     """Register the captures under ``captures`` and materialise their new or changed assets.
@@ -166,6 +167,8 @@ def run_captures(
         extra_assets: more per-capture assets to materialise for every capture that runs.
         section_assets: the per-capture assets of each section to keep up to date (default: the
             stereo chain only; see :func:`~smallcrop_pipelines.assets.captures.plan_capture_runs`).
+        batch_size: most captures per Dagster run (consecutive captures needing the same assets
+            share a run; a batch in which a capture fails is re-run capture by capture).
         progress: where one-line progress messages go.
     """
     from smallcrop_pipelines.assets.captures import STEREO_ONLY
@@ -190,31 +193,68 @@ def run_captures(
     summary.unchanged = [ref.relpath for ref in plan.unchanged]
     if plan.unchanged:
         progress(f"{len(plan.unchanged)} capture(s) unchanged since their last run: nothing to do for them")
-    for i, run in enumerate(plan.runs, 1):
-        selection = list(dict.fromkeys([*run.asset_keys, *extra_assets]))
-        progress(
-            f"[{i}/{len(plan.runs)}] {run.ref.relpath} ({run.ref.key}): {', '.join(k.path[-1] for k in selection)}"
-        )
+    order = instance.get_dynamic_partitions(CAPTURES.name)
+    batches = batch_runs(plan.runs, order, batch_size)
+    plan_for = STEREO_ONLY if section_assets is None else section_assets
+
+    def execute(batch: PlannedBatch) -> dg.ExecuteInProcessResult:
+        selection = list(dict.fromkeys([*batch.asset_keys, *extra_assets]))
         result = job.execute_in_process(
             instance=instance,
-            partition_key=run.ref.key,
+            partition_key=batch.partition_key,
             asset_selection=selection,
             raise_on_error=False,
             run_config=QUIET_RUN_CONFIG,
             tags={
-                "smallcrop/capture": run.ref.relpath,
+                "smallcrop/capture": batch.describe(),
+                **batch.tags,
                 PID_TAG: str(os.getpid()),
                 HOST_TAG: socket.gethostname(),
             },
         )
         summary.run_ids.append(result.run_id)
+        return result
+
+    def run_alone(run: PlannedRun) -> None:
+        result = execute(PlannedBatch((run,)))
         if result.success:
             summary.succeeded.append(run.ref.relpath)
-        else:
-            reason = failure_reason(result)
-            summary.failed.append((run.ref.relpath, reason))
-            progress(f"    FAILED {run.ref.relpath}: {reason}")
-            record_failed_capture(out, run.ref, run.versions.images, reason)
+            return
+        reason = failure_reason(result)
+        summary.failed.append((run.ref.relpath, reason))
+        progress(f"    FAILED {run.ref.relpath}: {reason}")
+        record_failed_capture(out, run.ref, run.versions.images, reason)
+
+    for i, batch in enumerate(batches, 1):
+        progress(
+            f"[{i}/{len(batches)}] {batch.describe()}: {', '.join(k.path[-1] for k in batch.asset_keys)}"
+        )
+        if len(batch.runs) == 1:
+            run_alone(batch.runs[0])
+            continue
+        result = execute(batch)
+        if result.success:
+            summary.succeeded.extend(run.ref.relpath for run in batch.runs)
+            continue
+        # the captures that did not fail are stored and materialised up to the failed step: plan
+        # again what each still needs and run them one by one, so each failure is its own
+        progress(
+            f"    a capture of this batch failed ({failure_reason(result)}); running its captures one by one"
+        )
+        keys = set(batch.keys)
+        again = {
+            r.ref.key: r
+            for r in plan_capture_runs(instance, captures, sections, plan_for).runs
+            if r.ref.key in keys
+        }
+        for run in batch.runs:
+            if run.ref.key in again:
+                progress(
+                    f"    {run.ref.relpath}: {', '.join(k.path[-1] for k in again[run.ref.key].asset_keys)}"
+                )
+                run_alone(again[run.ref.key])
+            else:
+                summary.succeeded.append(run.ref.relpath)
     return summary
 
 
@@ -224,33 +264,23 @@ def record_failed_capture(out: str | Path, ref, fingerprint: str, reason: str) -
     Its earlier results stay as they were (a capture that ran before and now fails keeps them
     until it runs again); a later successful run replaces this row.
     """
-    import pandas as pd
-
     from smallcrop_pipelines.resources.stores import stores_for_out
 
-    row = pd.DataFrame(
-        [
-            {
-                "capture_key": ref.key,
-                "section": ref.section,
-                "relpath": ref.relpath,
-                "day": ref.day,
-                "group_name": ref.group,
-                "fingerprint": fingerprint,
-                "registered_at": pd.Timestamp.now(tz="UTC").tz_localize(None),
-                "status": "failed",
-                "error": reason,
-            }
-        ]
-    )
+    row = failed_capture_row(ref, fingerprint, reason)
     stores_for_out(out)["tables"].replace_partition("captures", row, key={"capture_key": ref.key})
 
 
 def run_fruitlets(
-    captures: str | Path, out: str | Path, *, env: str = "local", progress: Callable[[str], None] = print
+    captures: str | Path,
+    out: str | Path,
+    *,
+    env: str = "local",
+    batch_size: int = DEFAULT_BATCH_SIZE,
+    progress: Callable[[str], None] = print,
 ) -> tuple[RunSummary, dg.ExecuteInProcessResult]:
-    """The fruitlet pipeline: every new or changed capture of ``fruitlets/`` (one run each: stereo,
-    tags, masks, sizes), then one ``season`` run (tracks and growth tables over all captures).
+    """The fruitlet pipeline: every new or changed capture of ``fruitlets/`` (stereo, tags, masks,
+    sizes; in batches of up to ``batch_size`` captures per run), then one ``season`` run (tracks
+    and growth tables over all captures).
 
     Returns:
         The per-capture summary and the season run's result.
@@ -259,7 +289,13 @@ def run_fruitlets(
     from smallcrop_pipelines.definitions import build_definitions, season_job
 
     summary = run_captures(
-        captures, out, sections=("fruitlets",), env=env, section_assets=SECTION_ASSETS, progress=progress
+        captures,
+        out,
+        sections=("fruitlets",),
+        env=env,
+        section_assets=SECTION_ASSETS,
+        batch_size=batch_size,
+        progress=progress,
     )
     progress("season: fruitlet tracks and growth tables")
     defs = build_definitions(Path(captures).resolve(), Path(out).resolve(), env)

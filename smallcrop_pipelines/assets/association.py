@@ -49,6 +49,14 @@ class AssociationTrainingConfig(dg.Config):
         default="sgbm",
         description="Disparity of the simulated captures: 'sgbm' (the pipeline's default backend) or 'depth' (+ noise).",
     )
+    detector_faults: str = Field(
+        default="realistic",
+        description=(
+            "Faults added to the truth masks (smallcrop_pipelines.association.dataset.NOISE_MODELS): "
+            "'light' (misses, ±1 px masks, 3 % wrong classes) or 'realistic' (also false positives, "
+            "split and coarse masks, part of the cluster classified out of it, lower scores)."
+        ),
+    )
     level_cycle: list[str] = Field(
         default=["default", "default", "medium", "hard"],
         description="Wind/fall/occlusion levels of season k: level_cycle[k % len] (default, medium, hard).",
@@ -120,7 +128,7 @@ def _curve_plot(curves: dict[str, list[float]]) -> dg.MetadataValue:
     )
 
 
-@dg.asset(group_name=GROUP, code_version="1", kinds={"pytorch"})
+@dg.asset(group_name=GROUP, code_version="2", kinds={"pytorch"})
 def association_model(
     context: dg.AssetExecutionContext, config: AssociationTrainingConfig, arrays: ArrayStoreResource
 ) -> dg.MaterializeResult:
@@ -131,6 +139,7 @@ def association_model(
     precision / recall / matching-score curves, final metrics, weights path, size and sha256.
     """
     from smallcrop_pipelines.association.dataset import (
+        NOISE_MODELS,
         build_records,
         season_specs,
         simulator_fingerprint,
@@ -144,6 +153,12 @@ def association_model(
         raise dg.Failure("association_model: OUT is not a local folder; set cache_dir and weights_out")
     cache = Path(config.cache_dir) if config.cache_dir else out / "association" / "training_set"
     weights = Path(config.weights_out) if config.weights_out else out / "association" / WEIGHTS_NAME
+    if config.detector_faults not in NOISE_MODELS:
+        raise dg.Failure(
+            f"association_model: detector_faults must be one of {sorted(NOISE_MODELS)} "
+            f"(got {config.detector_faults!r})"
+        )
+    noise = NOISE_MODELS[config.detector_faults]
 
     def specs(first: int, sizes: list[str]):
         result = []
@@ -169,6 +184,7 @@ def association_model(
                 level_cycle=config.level_cycle,
                 disparity=config.disparity,
                 detector=detector,
+                noise=noise,
             )
         return result
 
@@ -227,6 +243,7 @@ def association_model(
             "disparity": config.disparity,
             "simulator": simulator_fingerprint(),
             "level_cycle": config.level_cycle,
+            "detector_faults": config.detector_faults,
             "train_captures": len(train_recs),
             "train_pairs": len(pairs),
             "val_captures": len(val_recs),

@@ -12,6 +12,7 @@ agree on what "new" and "changed" mean:
 * an unchanged capture runs nothing.
 """
 
+import hashlib
 import json
 import os
 from collections.abc import Iterable
@@ -20,6 +21,7 @@ from pathlib import Path
 
 import dagster as dg
 
+from smallcrop_pipelines.assets.batch import DATA_VERSION_TAG, RANGE_END_TAG, RANGE_START_TAG
 from smallcrop_pipelines.capture.layout import (
     CaptureRef,
     CaptureVersions,
@@ -28,6 +30,7 @@ from smallcrop_pipelines.capture.layout import (
     discover_captures,
 )
 from smallcrop_pipelines.resources.cameras import ReplayStereoCamera
+from smallcrop_pipelines.resources.stores import TableStoreResource
 
 CAPTURES = dg.DynamicPartitionsDefinition(name="captures")
 STEREO_SECTIONS = ("fruitlets", "sorghum")
@@ -50,7 +53,10 @@ SECTION_ASSETS: dict[str, tuple[dg.AssetKey, ...]] = {
 #: Only the stereo chain, whatever the section (``smallcrop run stereo``).
 STEREO_ONLY: dict[str, tuple[dg.AssetKey, ...]] = {"fruitlets": IMAGE_ASSETS, "sorghum": IMAGE_ASSETS}
 VERSION_SOURCES = {IMAGE_ASSETS[0]: "images", POSE_ASSETS[0]: "pose"}
-DATA_VERSION_TAG = "dagster/data_version"
+#: Most captures one run materialises (``SMALLCROP_BATCH_SIZE``): bigger batches spread the
+#: per-run and per-step overhead thinner; a batch with a failing capture is re-run capture by
+#: capture by the CLI, so very large batches make a failure costlier.
+DEFAULT_BATCH_SIZE = int(os.environ.get("SMALLCROP_BATCH_SIZE", "16"))
 
 
 @dataclass(frozen=True)
@@ -65,6 +71,85 @@ class PlannedRun:
     def run_key(self) -> str:
         """Unique per capture and content: the sensor never launches the same work twice."""
         return f"{self.ref.key}:{self.versions.images}:{self.versions.pose}"
+
+
+@dataclass(frozen=True)
+class PlannedBatch:
+    """Captures materialised in one run: the same assets, consecutive ``captures`` partitions."""
+
+    runs: tuple[PlannedRun, ...]
+
+    @property
+    def keys(self) -> list[str]:
+        return [run.ref.key for run in self.runs]
+
+    @property
+    def asset_keys(self) -> tuple[dg.AssetKey, ...]:
+        return self.runs[0].asset_keys
+
+    @property
+    def run_key(self) -> str:
+        """Unique per set of captures, their content and the assets to run (one capture: its
+        :attr:`PlannedRun.run_key`). After a batch with a failing capture, the others need other
+        assets than the failed one, so they are planned (and keyed) apart from it."""
+        if len(self.runs) == 1:
+            return self.runs[0].run_key
+        text = "\n".join(
+            [*(run.run_key for run in self.runs), *(k.to_user_string() for k in self.asset_keys)]
+        )
+        digest = hashlib.sha256(text.encode()).hexdigest()[:24]
+        return f"batch:{self.runs[0].ref.key}..{self.runs[-1].ref.key}:{digest}"
+
+    @property
+    def partition_key(self) -> str | None:
+        """The partition of a one-capture run (``None`` for a range)."""
+        return self.runs[0].ref.key if len(self.runs) == 1 else None
+
+    @property
+    def tags(self) -> dict[str, str]:
+        """Run tags selecting the batch's partition range (none for one capture)."""
+        if len(self.runs) == 1:
+            return {}
+        return {RANGE_START_TAG: self.runs[0].ref.key, RANGE_END_TAG: self.runs[-1].ref.key}
+
+    def describe(self) -> str:
+        first = self.runs[0].ref.relpath
+        return (
+            first
+            if len(self.runs) == 1
+            else f"{first} … {self.runs[-1].ref.relpath} ({len(self.runs)} captures)"
+        )
+
+
+def batch_runs(
+    runs: Iterable[PlannedRun], partition_order: list[str], max_size: int = DEFAULT_BATCH_SIZE
+) -> list[PlannedBatch]:
+    """Group planned runs into batches: same assets, consecutive in ``partition_order``, at most ``max_size``.
+
+    A Dagster partition range covers every partition between its ends, so a batch never spans a
+    capture that is not in it. ``partition_order`` is the registered order of the ``captures``
+    partitions (new keys appended in plan order, as the CLI and the sensor register them).
+    """
+    if max_size < 1:
+        raise ValueError(f"batch size must be >= 1 (got {max_size})")
+    index = {key: i for i, key in enumerate(partition_order)}
+    groups: dict[tuple[dg.AssetKey, ...], list[PlannedRun]] = {}
+    for run in runs:
+        if run.ref.key not in index:
+            raise ValueError(f"capture {run.ref.key} is not a registered partition")
+        groups.setdefault(run.asset_keys, []).append(run)
+    batches: list[PlannedBatch] = []
+    for members in groups.values():
+        members.sort(key=lambda r: index[r.ref.key])
+        current: list[PlannedRun] = []
+        for run in members:
+            if current and (len(current) >= max_size or index[run.ref.key] != index[current[-1].ref.key] + 1):
+                batches.append(PlannedBatch(tuple(current)))
+                current = []
+            current.append(run)
+        if current:
+            batches.append(PlannedBatch(tuple(current)))
+    return batches
 
 
 @dataclass
@@ -158,8 +243,9 @@ def build_capture_sensor(job) -> dg.SensorDefinition:
     """The sensor that watches the camera's capture root and registers each new capture.
 
     Each evaluation discovers the root, adds new captures as ``captures`` partitions (exactly
-    once: a key already registered is never added again) and requests one run per capture with
-    work to do, keyed by content so that a capture is never launched twice for the same files.
+    once: a key already registered is never added again) and requests one run per batch of
+    captures with the same work to do (:func:`batch_runs`, at most ``SMALLCROP_BATCH_SIZE``),
+    keyed by content so that the same captures are never launched twice for the same files.
     Layout problems are logged once each (remembered in the cursor). The evaluation interval is
     ``SMALLCROP_SENSOR_INTERVAL_S`` seconds (default 60): each evaluation hashes the capture files.
     """
@@ -181,14 +267,15 @@ def build_capture_sensor(job) -> dg.SensorDefinition:
             if str(problem) not in reported:
                 context.log.warning(f"skipped (does not match the layout): {problem}")
                 reported.add(str(problem))
+        order = [*context.instance.get_dynamic_partitions(CAPTURES.name), *plan.new_keys]
         requests = [
             dg.RunRequest(
-                run_key=run.run_key,
-                partition_key=run.ref.key,
-                asset_selection=list(run.asset_keys),
-                tags={"smallcrop/capture": run.ref.relpath},
+                run_key=batch.run_key,
+                partition_key=batch.partition_key,
+                asset_selection=list(batch.asset_keys),
+                tags={"smallcrop/capture": batch.describe(), **batch.tags},
             )
-            for run in plan.runs
+            for batch in batch_runs(plan.runs, order)
         ]
         if plan.new_keys:
             context.log.info(f"registering {len(plan.new_keys)} new capture(s)")
@@ -200,3 +287,76 @@ def build_capture_sensor(job) -> dg.SensorDefinition:
         )
 
     return capture_sensor
+
+
+def step_failure_reason(events: Iterable[dg.DagsterEvent]) -> str:
+    """The one-line reason of the first failed step among ``events``: its innermost error message."""
+    for event in events:
+        if event.is_step_failure and event.step_failure_data is not None:
+            error = event.step_failure_data.error
+            while error is not None and error.cause is not None:
+                error = error.cause
+            if error is not None:
+                message = error.message.strip()
+                prefix = f"{error.cls_name}: "
+                if error.cls_name and message.startswith(prefix):
+                    message = message[len(prefix) :]
+                elif error.cls_name and f".{prefix}" in message.splitlines()[0]:
+                    message = message.split(f".{prefix}", 1)[1]
+                return f"{event.step_key}: {message.splitlines()[-1] if message else error.cls_name}"
+    return "run failed (see the Dagster UI for the log)"
+
+
+def failed_capture_row(ref: CaptureRef, fingerprint: str, reason: str):
+    """The ``captures`` table row of a capture whose run failed (``status = 'failed'``, the reason)."""
+    import pandas as pd
+
+    return pd.DataFrame(
+        [
+            {
+                "capture_key": ref.key,
+                "section": ref.section,
+                "relpath": ref.relpath,
+                "day": ref.day,
+                "group_name": ref.group,
+                "fingerprint": fingerprint,
+                "registered_at": pd.Timestamp.now(tz="UTC").tz_localize(None),
+                "status": "failed",
+                "error": reason,
+            }
+        ]
+    )
+
+
+def build_capture_failure_sensor(job) -> dg.SensorDefinition:
+    """Records a failed one-capture run of ``job`` in the ``captures`` table, as the CLI does.
+
+    Runs launched by the daemon (the capture sensor's) get the same ``status = 'failed'`` row
+    and reason as ``smallcrop run``. A failed batch is not recorded: its captures that did not
+    fail were materialised, the capture sensor plans the rest again, and a capture that fails
+    on its own then gets its row.
+    """
+
+    @dg.run_failure_sensor(
+        name="capture_failure_sensor",
+        monitored_jobs=[job],
+        default_status=dg.DefaultSensorStatus.RUNNING,
+        description="Records the reason of a failed capture run in the captures table.",
+    )
+    def capture_failure_sensor(
+        context: dg.RunFailureSensorContext, camera: ReplayStereoCamera, tables: TableStoreResource
+    ):
+        key = context.dagster_run.tags.get("dagster/partition")
+        if key is None:
+            return
+        try:
+            ref = camera.locate(key)
+        except Exception as err:  # the capture's folder is gone: nothing to record it against
+            context.log.warning(f"failed run {context.dagster_run.run_id}: capture {key}: {err}")
+            return
+        reason = step_failure_reason(e for e in context.get_step_failure_events())
+        row = failed_capture_row(ref, capture_versions(camera.root, ref).images, reason)
+        tables.replace_partition("captures", row, key={"capture_key": key})
+        context.log.info(f"{ref.relpath}: recorded as failed ({reason})")
+
+    return capture_failure_sensor

@@ -24,13 +24,15 @@ import dagster as dg
 import numpy as np
 import pandas as pd
 
+from smallcrop_pipelines.assets.batch import CAPTURE_BACKFILL, CaptureOutput, materialize_captures
 from smallcrop_pipelines.assets.captures import CAPTURES
 from smallcrop_pipelines.assets.metadata import markdown_table, preview, timed
 from smallcrop_pipelines.assets.stereo import _rig_of, disparities, rectified_frames
 from smallcrop_pipelines.errors import InputError
 from smallcrop_pipelines.fruitlets.association import CaptureObservation, build_tracks
+from smallcrop_pipelines.fruitlets.centres import fruit_centres_tag
 from smallcrop_pipelines.fruitlets.detections import FruitletDetection, pack, unpack
-from smallcrop_pipelines.fruitlets.sizing import size_detection
+from smallcrop_pipelines.fruitlets.sizing import size_detection, size_record
 from smallcrop_pipelines.fruitlets.tags import TagDetection, cluster_tag, detect_tags, tag_pose_from_stereo
 from smallcrop_pipelines.resources.association import FruitletAssociator
 from smallcrop_pipelines.resources.segmentation import FruitletSegmenter
@@ -49,16 +51,24 @@ def _tags_from_arrays(arrays: dict[str, np.ndarray]) -> list[TagDetection]:
 
 
 @dg.asset(
-    partitions_def=CAPTURES, group_name=GROUP, code_version="1", deps=[rectified_frames], kinds={"zarr"}
+    partitions_def=CAPTURES,
+    backfill_policy=CAPTURE_BACKFILL,
+    group_name=GROUP,
+    code_version="1",
+    deps=[rectified_frames],
+    kinds={"zarr"},
 )
-def cluster_tags(context: dg.AssetExecutionContext, arrays: ArrayStoreResource) -> dg.MaterializeResult:
+def cluster_tags(context: dg.AssetExecutionContext, arrays: ArrayStoreResource):
     """AprilTags (tag36h11) in the left image and the capture's cluster id (CONTRACTS.md §3).
 
     Zarr group ``cluster_tags/<key>``: ``tag_ids`` (N,), ``corners_px`` (N, 4, 2), ``hamming``,
     ``decision_margin``; attrs ``tag_id`` (None unless exactly one id is seen), ``status``
     (``ok``, ``no_tag``, ``ambiguous_tag``) and ``error``.
     """
-    key = context.partition_key
+    yield from materialize_captures(context, lambda key: _cluster_tags(context, arrays, key))
+
+
+def _cluster_tags(context: dg.AssetExecutionContext, arrays: ArrayStoreResource, key: str) -> CaptureOutput:
     _, frame_attrs = _rig_of(arrays, key)
     left = arrays.read_array("rectified_frames", key, "left")
     timings: dict[str, float] = {}
@@ -83,7 +93,7 @@ def cluster_tags(context: dg.AssetExecutionContext, arrays: ArrayStoreResource) 
         },
         attrs={"tag_id": tag_id, "status": status, "error": error, **timings},
     )
-    return dg.MaterializeResult(
+    return CaptureOutput(
         metadata={
             "capture": frame_attrs["relpath"],
             "tag_id": dg.MetadataValue.int(tag_id) if tag_id is not None else dg.MetadataValue.text("none"),
@@ -108,16 +118,15 @@ def _overlay(image: np.ndarray, detections: list[FruitletDetection], tag: TagDet
 
 @dg.asset(
     partitions_def=CAPTURES,
+    backfill_policy=CAPTURE_BACKFILL,
     group_name=GROUP,
     code_version="1",
     deps=[cluster_tags, disparities],
     kinds={"zarr"},
 )
 def fruitlet_masks(
-    context: dg.AssetExecutionContext,
-    segmentation: FruitletSegmenter,
-    arrays: ArrayStoreResource,
-) -> dg.MaterializeResult:
+    context: dg.AssetExecutionContext, segmentation: FruitletSegmenter, arrays: ArrayStoreResource
+):
     """Fruitlet detections of the capture: one mask per fruitlet, a score and the cluster class.
 
     Computed by the configured segmentation backend (classical by default) from the left image,
@@ -126,7 +135,12 @@ def fruitlet_masks(
     (:func:`~smallcrop_pipelines.fruitlets.detections.pack`) and ``T_camera_tag`` (4, 4; NaN
     when the stereo gave no tag pose); attrs ``tag_id``, ``status``, ``error``, backend.
     """
-    key = context.partition_key
+    yield from materialize_captures(context, lambda key: _masks(context, segmentation, arrays, key))
+
+
+def _masks(
+    context: dg.AssetExecutionContext, segmentation: FruitletSegmenter, arrays: ArrayStoreResource, key: str
+) -> CaptureOutput:
     rig, frame_attrs = _rig_of(arrays, key)
     tag_attrs = arrays.attrs("cluster_tags", key)
     status, error, tag_id = tag_attrs["status"], tag_attrs["error"], tag_attrs["tag_id"]
@@ -155,8 +169,7 @@ def fruitlet_masks(
         attrs={"tag_id": tag_id, "status": status, "error": error, "backend": backend, **timings},
     )
     n_in = sum(d.in_cluster for d in detections)
-    context.log.info(f"{frame_attrs['relpath']}: {len(detections)} fruitlet(s), {n_in} in cluster {tag_id}")
-    return dg.MaterializeResult(
+    return CaptureOutput(
         metadata={
             "capture": frame_attrs["relpath"],
             "status": status,
@@ -174,69 +187,54 @@ def _day_and_name(frame_attrs: dict) -> tuple[dt.date | None, str]:
     return day, Path(frame_attrs["relpath"]).name
 
 
-def _tag_frame(points_cam: np.ndarray, T_camera_tag: np.ndarray) -> np.ndarray:
-    if not np.all(np.isfinite(T_camera_tag)):
-        return np.full_like(points_cam, np.nan)
-    R, t = T_camera_tag[:3, :3], T_camera_tag[:3, 3]
-    return (points_cam - t) @ R
-
-
 @dg.asset(
     partitions_def=CAPTURES,
+    backfill_policy=CAPTURE_BACKFILL,
     group_name=GROUP,
     code_version="1",
     deps=[fruitlet_masks],
     pool="duckdb_writer",
     kinds={"duckdb"},
 )
-def fruitlet_sizes(
-    context: dg.AssetExecutionContext, arrays: ArrayStoreResource, tables: TableStoreResource
-) -> dg.MaterializeResult:
+def fruitlet_sizes(context: dg.AssetExecutionContext, arrays: ArrayStoreResource, tables: TableStoreResource):
     """Ellipse sizes of the capture's fruitlets -> table ``fruitlet_sizes`` (CONTRACTS.md §6).
 
     ``diameter_mm = minor_px · Z / fx`` with ``Z`` the depth of the largest disparity in a square
     window at the fruit centre (:mod:`smallcrop_pipelines.fruitlets.sizing`). Extra columns:
     ``capture_key``, ``outcome`` (why ``diameter_mm`` is NULL), ``n_fit_points`` and the fruit
-    centre in the cluster tag's frame ``x_tag_m, y_tag_m, z_tag_m`` (for association). The
-    capture's row in ``fruitlet_captures`` says what happened to it.
+    centre in the cluster tag's frame ``x_tag_m, y_tag_m, z_tag_m`` (for association: the median
+    3-D point of the mask, :func:`~smallcrop_pipelines.fruitlets.centres.fruit_centre_camera`). The
+    capture's row in ``fruitlet_captures`` says what happened to it. A batch of captures writes
+    its rows in one transaction.
     """
-    key = context.partition_key
+    yield from materialize_captures(context, lambda key: _sizes(context, arrays, key), tables)
+
+
+def _sizes(context: dg.AssetExecutionContext, arrays: ArrayStoreResource, key: str) -> CaptureOutput:
     rig, frame_attrs = _rig_of(arrays, key)
     mask_attrs = arrays.attrs("fruitlet_masks", key)
     packed = arrays.read("fruitlet_masks", key)
     detections = unpack(packed)
     disp = arrays.read_array("disparities", key, "disparity_px")
     day, name = _day_and_name(frame_attrs)
+    T = packed["T_camera_tag"]
+    centres = fruit_centres_tag(detections, disp, rig, T if np.all(np.isfinite(T)) else None)
     rows = []
-    for i, det in enumerate(detections):
-        s = size_detection(det, disp, rig)
-        z = rig.depth_m(s.disparity_px) if np.isfinite(s.disparity_px) else np.nan
-        cam = np.array([(s.u_px - rig.cx) * z / rig.fx, (s.v_px - rig.cy) * z / rig.fy, z])
-        tag_xyz = _tag_frame(cam[None], packed["T_camera_tag"])[0]
+    for i, (det, tag_xyz) in enumerate(zip(detections, centres, strict=True)):
         rows.append(
             {
                 "day": day,
                 "capture": name,
                 "tag_id": mask_attrs["tag_id"],
                 "detection_id": i,
-                "in_cluster": det.in_cluster,
-                "score": det.score,
-                "u_px": s.u_px,
-                "v_px": s.v_px,
-                "major_px": s.major_px,
-                "minor_px": s.minor_px,
-                "disparity_px": s.disparity_px,
-                "diameter_mm": s.diameter_mm if np.isfinite(s.diameter_mm) else None,
+                **size_record(det, size_detection(det, disp, rig)),
                 "capture_key": key,
-                "outcome": s.outcome,
-                "n_fit_points": s.n_fit_points,
                 "x_tag_m": float(tag_xyz[0]),
                 "y_tag_m": float(tag_xyz[1]),
                 "z_tag_m": float(tag_xyz[2]),
             }
         )
     sizes = pd.DataFrame(rows, columns=list(_SIZE_COLUMNS))
-    n = tables.replace_partition("fruitlet_sizes", sizes, key={"capture_key": key})  # no rows: deletes
     sized = int(sizes["diameter_mm"].notna().sum()) if len(sizes) else 0
     capture_row = pd.DataFrame(
         [
@@ -254,14 +252,16 @@ def fruitlet_sizes(
             }
         ]
     )
-    tables.replace_partition("fruitlet_captures", capture_row, key={"capture_key": key})
     unsized = [r for r in rows if r["outcome"]]
-    for r in unsized:
-        context.log.warning(f"{frame_attrs['relpath']}: detection {r['detection_id']}: {r['outcome']}")
+    if unsized:
+        context.log.warning(
+            f"{frame_attrs['relpath']}: {len(unsized)} detection(s) not sized: "
+            + "; ".join(f"{r['detection_id']}: {r['outcome']}" for r in unsized)
+        )
     metadata: dict[str, object] = {
         "capture": frame_attrs["relpath"],
         "status": mask_attrs["status"],
-        "rows": n,
+        "rows": len(sizes),
         "sized": sized,
         "unsized": len(unsized),
     }
@@ -269,7 +269,13 @@ def fruitlet_sizes(
         metadata["sizes"] = markdown_table(
             sizes[["detection_id", "in_cluster", "score", "minor_px", "disparity_px", "diameter_mm"]]
         )
-    return dg.MaterializeResult(metadata=metadata)
+    return CaptureOutput(
+        metadata=metadata,
+        rows=[
+            ("fruitlet_sizes", sizes, {"capture_key": key}),  # no rows: deletes the capture's
+            ("fruitlet_captures", capture_row, {"capture_key": key}),
+        ],
+    )
 
 
 _SIZE_COLUMNS = (

@@ -22,7 +22,9 @@ def preview(image: np.ndarray, *, title: str = "preview") -> dg.MetadataValue:
     NaN shows black.
     """
     if image.dtype != np.uint8:
-        values = image.astype(np.float32)
+        # scale on the thumbnail's pixels (nearest: NaN stays NaN), not the whole image's
+        step = max(1, image.shape[1] // PREVIEW_WIDTH_PX)
+        values = image[::step, ::step].astype(np.float32)
         finite = np.isfinite(values)
         if finite.any():
             lo, hi = np.percentile(values[finite], [2, 98])

@@ -10,6 +10,7 @@ import dagster as dg
 import numpy as np
 import pandas as pd
 
+from smallcrop_pipelines.assets.batch import CAPTURE_BACKFILL, CaptureOutput, materialize_captures
 from smallcrop_pipelines.assets.captures import CAPTURES
 from smallcrop_pipelines.assets.metadata import preview, timed
 from smallcrop_pipelines.capture.layout import capture_versions
@@ -18,26 +19,33 @@ from smallcrop_pipelines.resources.cameras import ReplayStereoCamera
 from smallcrop_pipelines.resources.disparity import DisparityBackend
 from smallcrop_pipelines.resources.stores import ArrayStoreResource, TableStoreResource
 from smallcrop_pipelines.stereo.rectify import rectification_for, rectify_pair
-from smallcrop_pipelines.stereo.reproject import depth_from_disparity, points_from_disparity
+from smallcrop_pipelines.stereo.reproject import points_from_disparity
 
 GROUP = "stereo"
 
 
 class StereoConfig(dg.Config):
-    """Working distances per layout section, from which the disparity search range follows.
+    """Working distance and depth band per layout section, from which the disparity search range follows.
 
-    A hand-held fruitlet capture is taken at about 0.2–0.35 m (0.27 m ± 1/3 covers 0.18–0.36 m),
-    a panicle scan at about 0.3 m;
-    the disparity backend derives its search range from the rig and this distance.
+    A hand-held fruitlet capture is taken at about 0.2–0.35 m from the cluster, whose fruit hang
+    up to a few centimetres in front of and behind its tag: 0.265 m ± 40 % covers 0.16–0.37 m.
+    A panicle scan is taken at about 0.3 m (± the backend's default band, 1/3). The disparity
+    backend derives its search range from the rig and these.
     """
 
-    fruitlets_working_distance_m: float = 0.27
+    fruitlets_working_distance_m: float = 0.265
+    fruitlets_depth_tolerance: float = 0.4
     sorghum_working_distance_m: float = 0.3
+    #: ``None``: the disparity backend's own band.
+    sorghum_depth_tolerance: float | None = None
 
     def working_distance_m(self, section: str) -> float:
         return {"fruitlets": self.fruitlets_working_distance_m, "sorghum": self.sorghum_working_distance_m}[
             section
         ]
+
+    def depth_tolerance(self, section: str) -> float | None:
+        return {"fruitlets": self.fruitlets_depth_tolerance, "sorghum": self.sorghum_depth_tolerance}[section]
 
 
 def _rig_of(arrays: ArrayStoreResource, key: str) -> tuple[StereoRig, dict]:
@@ -49,13 +57,14 @@ def _rig_of(arrays: ArrayStoreResource, key: str) -> tuple[StereoRig, dict]:
 
 @dg.asset(
     partitions_def=CAPTURES,
+    backfill_policy=CAPTURE_BACKFILL,
     group_name=GROUP,
     code_version="1",
     kinds={"zarr"},
 )
 def rectified_frames(
     context: dg.AssetExecutionContext, camera: ReplayStereoCamera, arrays: ArrayStoreResource
-) -> dg.MaterializeResult:
+):
     """The capture's stereo pair, validated against its rig and rectified.
 
     Zarr group ``rectified_frames/<key>``: ``left``, ``right`` (H, W, 3) uint8 RGB; attrs ``rig``
@@ -63,7 +72,10 @@ def rectified_frames(
     an unrectified rig are undistorted and rectified with OpenCV. The data version is the content
     hash of the images and rig file, so an unchanged capture is recognised as such.
     """
-    key = context.partition_key
+    yield from materialize_captures(context, lambda key: _rectify(camera, arrays, key))
+
+
+def _rectify(camera: ReplayStereoCamera, arrays: ArrayStoreResource, key: str) -> CaptureOutput:
     root = camera.root
     ref = camera.locate(key)
     timings: dict[str, float] = {}
@@ -88,9 +100,8 @@ def rectified_frames(
     }
     with timed(timings, "write_s"):
         path = arrays.write("rectified_frames", key, {"left": left, "right": right}, attrs=attrs)
-    context.log.info(f"{ref.relpath}: {rig.width}×{rig.height} pair stored at {path}")
-    return dg.MaterializeResult(
-        data_version=dg.DataVersion(version),
+    return CaptureOutput(
+        data_version=version,
         metadata={
             "capture": ref.relpath,
             "shape": str(left.shape),
@@ -105,6 +116,7 @@ def rectified_frames(
 
 @dg.asset(
     partitions_def=CAPTURES,
+    backfill_policy=CAPTURE_BACKFILL,
     group_name=GROUP,
     code_version="1",
     deps=[rectified_frames],
@@ -115,28 +127,43 @@ def disparities(
     config: StereoConfig,
     disparity: DisparityBackend,
     arrays: ArrayStoreResource,
-) -> dg.MaterializeResult:
+):
     """Left-image disparity of the rectified pair, in px (float32 (H, W), NaN where invalid).
 
     Computed by the configured disparity backend (OpenCV SGBM by default) over the search
     range that the rig and the section's working distance imply. Zarr group
     ``disparities/<key>``: ``disparity_px``; attrs: backend description and range.
     """
-    key = context.partition_key
+    yield from materialize_captures(context, lambda key: _disparity(context, config, disparity, arrays, key))
+
+
+def _disparity(
+    context: dg.AssetExecutionContext,
+    config: StereoConfig,
+    disparity: DisparityBackend,
+    arrays: ArrayStoreResource,
+    key: str,
+) -> CaptureOutput:
     rig, frame_attrs = _rig_of(arrays, key)
     pair = arrays.read("rectified_frames", key)
     working_distance_m = config.working_distance_m(frame_attrs["section"])
     timings: dict[str, float] = {}
     with timed(timings, "disparity_s"):
-        disp = disparity.compute(pair["left"], pair["right"], rig, working_distance_m=working_distance_m)
-    valid = np.isfinite(disp)
-    depth = depth_from_disparity(disp, rig)
-    finite_depth = depth[np.isfinite(depth)]
+        disp = disparity.compute(
+            pair["left"],
+            pair["right"],
+            rig,
+            working_distance_m=working_distance_m,
+            depth_tolerance=config.depth_tolerance(frame_attrs["section"]),
+        )
+    values = disp[np.isfinite(disp)]
+    front = values[values + rig.doffs_px > 0]  # in front of the camera
+    # depth falls monotonically with disparity: the median depth is the depth of the median disparity
     stats = {
-        "valid_fraction": float(valid.mean()),
-        "min_disparity_px": float(np.nanmin(disp)) if valid.any() else float("nan"),
-        "max_disparity_px": float(np.nanmax(disp)) if valid.any() else float("nan"),
-        "median_depth_m": float(np.median(finite_depth)) if finite_depth.size else float("nan"),
+        "valid_fraction": float(values.size / disp.size),
+        "min_disparity_px": float(values.min()) if values.size else float("nan"),
+        "max_disparity_px": float(values.max()) if values.size else float("nan"),
+        "median_depth_m": float(rig.depth_m(float(np.median(front)))) if front.size else float("nan"),
         "working_distance_m": working_distance_m,
     }
     attrs = {"backend": disparity.describe(), **stats, **timings}
@@ -147,7 +174,7 @@ def disparities(
         context.log.warning(
             f"{frame_attrs['relpath']}: only {stats['valid_fraction']:.0%} of pixels have a valid disparity"
         )
-    return dg.MaterializeResult(
+    return CaptureOutput(
         metadata={
             "capture": frame_attrs["relpath"],
             "backend": dg.MetadataValue.json(disparity.describe()),
@@ -161,21 +188,24 @@ def disparities(
 
 @dg.asset(
     partitions_def=CAPTURES,
+    backfill_policy=CAPTURE_BACKFILL,
     group_name=GROUP,
     code_version="1",
     deps=[disparities],
     pool="duckdb_writer",
     kinds={"duckdb"},
 )
-def stereo_frames(
-    context: dg.AssetExecutionContext, arrays: ArrayStoreResource, tables: TableStoreResource
-) -> dg.MaterializeResult:
+def stereo_frames(context: dg.AssetExecutionContext, arrays: ArrayStoreResource, tables: TableStoreResource):
     """One row per capture in the DuckDB table ``stereo_frames`` (and ``captures``).
 
     Summarises the stereo stage: image size, backend, disparity range found, valid share,
-    median depth and timing. Re-materialising replaces the capture's rows.
+    median depth and timing. Re-materialising replaces the capture's rows (a batch of captures
+    writes its rows in one transaction).
     """
-    key = context.partition_key
+    yield from materialize_captures(context, lambda key: _stereo_rows(arrays, key), tables)
+
+
+def _stereo_rows(arrays: ArrayStoreResource, key: str) -> CaptureOutput:
     rig, frame_attrs = _rig_of(arrays, key)
     disp_attrs = arrays.attrs("disparities", key)
     day = pd.to_datetime(frame_attrs["day"]).date() if frame_attrs["day"] else None
@@ -209,27 +239,33 @@ def stereo_frames(
             }
         ]
     )
-    tables.replace_partition("captures", capture_row, key={"capture_key": key})
-    n = tables.replace_partition("stereo_frames", stereo_row, key={"capture_key": key})
-    return dg.MaterializeResult(
-        metadata={"rows": n, "capture": frame_attrs["relpath"], "table": "stereo_frames"}
+    return CaptureOutput(
+        metadata={"rows": len(stereo_row), "capture": frame_attrs["relpath"], "table": "stereo_frames"},
+        rows=[
+            ("captures", capture_row, {"capture_key": key}),
+            ("stereo_frames", stereo_row, {"capture_key": key}),
+        ],
     )
 
 
 @dg.asset(
     partitions_def=CAPTURES,
+    backfill_policy=CAPTURE_BACKFILL,
     group_name=GROUP,
     code_version="1",
     deps=[disparities],
     kinds={"zarr"},
 )
-def point_clouds(context: dg.AssetExecutionContext, arrays: ArrayStoreResource) -> dg.MaterializeResult:
+def point_clouds(context: dg.AssetExecutionContext, arrays: ArrayStoreResource):
     """Metric points of the valid disparities, in the left camera frame (on demand).
 
     Zarr group ``point_clouds/<key>``: ``points_m`` (N, 3) float32, ``pixels`` (N, 2) int32
     (row, column) and ``rgb`` (N, 3) uint8. Only stages that need clouds materialise it.
     """
-    key = context.partition_key
+    yield from materialize_captures(context, lambda key: _points(arrays, key))
+
+
+def _points(arrays: ArrayStoreResource, key: str) -> CaptureOutput:
     rig, frame_attrs = _rig_of(arrays, key)
     disp = arrays.read_array("disparities", key, "disparity_px")
     left = arrays.read_array("rectified_frames", key, "left")
@@ -246,33 +282,35 @@ def point_clouds(context: dg.AssetExecutionContext, arrays: ArrayStoreResource) 
         },
         attrs={"frame": "left camera (OpenCV axes)"},
     )
-    return dg.MaterializeResult(metadata={"capture": frame_attrs["relpath"], "points": int(valid.sum())})
+    return CaptureOutput(metadata={"capture": frame_attrs["relpath"], "points": int(valid.sum())})
 
 
 @dg.asset(
     partitions_def=CAPTURES,
+    backfill_policy=CAPTURE_BACKFILL,
     group_name=GROUP,
     code_version="1",
     kinds={"zarr"},
 )
-def frame_poses(
-    context: dg.AssetExecutionContext, camera: ReplayStereoCamera, arrays: ArrayStoreResource
-) -> dg.MaterializeResult:
+def frame_poses(context: dg.AssetExecutionContext, camera: ReplayStereoCamera, arrays: ArrayStoreResource):
     """The capture's ``pose.txt`` (``T_world_camera``, 4×4, metres), NaN when it has none.
 
     Depends only on ``pose.txt``: editing a pose re-runs this asset and what uses poses, never
     the stereo chain. Zarr group ``frame_poses/<key>``: ``T_world_camera`` (4, 4) float64.
     """
+    yield from materialize_captures(context, lambda key: _pose(camera, arrays, key))
+
+
+def _pose(camera: ReplayStereoCamera, arrays: ArrayStoreResource, key: str) -> CaptureOutput:
     from smallcrop_pipelines.capture.frames import POSE_FILENAME, read_pose
 
-    key = context.partition_key
     root = camera.root
     ref = camera.locate(key)
     pose_file = ref.folder(root) / POSE_FILENAME
     pose = read_pose(pose_file) if pose_file.is_file() else np.full((4, 4), np.nan)
     arrays.write("frame_poses", key, {"T_world_camera": pose}, attrs={"has_pose": pose_file.is_file()})
-    return dg.MaterializeResult(
-        data_version=dg.DataVersion(capture_versions(root, ref).pose),
+    return CaptureOutput(
+        data_version=capture_versions(root, ref).pose,
         metadata={"capture": ref.relpath, "has_pose": pose_file.is_file()},
     )
 

@@ -14,3 +14,5 @@ from pathlib import Path
 DEFAULT_WEIGHTS = Path(__file__).resolve().parents[2] / "assets" / "association" / "association_gnn.pt"
 #: Default match threshold of the gnn associator (mutual best pairs with ``P`` above it are kept).
 DEFAULT_MATCH_THRESHOLD = 0.2
+#: Default pair rule of the gnn associator (:data:`~.inference.PAIR_RULES`): any class.
+DEFAULT_PAIR_RULE = "all"

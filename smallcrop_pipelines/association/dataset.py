@@ -20,14 +20,14 @@ For training a capture is kept as a :class:`CaptureRecord`: the arrays cropped a
 nodes (so a season's set stays small) and cached on disk, one ``.npz`` per season.
 Pairs are two captures of the same tag on different days (:func:`training_pairs`).
 
-:func:`sim_levels` sets the simulator's wind (per-fruit and per-plant motion), falls
-(abscission) and occlusion (extra leaves) for the benchmark's harder setting, by setting the
-season module's constants for the duration of a ``with`` block.
+The simulator's wind (per-fruit and per-plant motion), falls (abscission) and occlusion (extra
+leaves) of a season are a :class:`~smallcrop_pipelines.sim.season.SeasonLevels`
+(:data:`LEVELS`: the simulator's default, :data:`MEDIUM_LEVELS`, the benchmark's
+:data:`HARD_LEVELS`), passed to the simulator.
 """
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import json
 import os
@@ -41,11 +41,13 @@ import numpy as np
 
 from smallcrop_pipelines.capture.rig import StereoRig
 from smallcrop_pipelines.fruitlets.association import CaptureObservation
+from smallcrop_pipelines.fruitlets.centres import fruit_centres_tag
 from smallcrop_pipelines.fruitlets.detections import FruitletDetection
 from smallcrop_pipelines.fruitlets.tags import TagDetection, detect_tags, tag_pose_from_stereo
+from smallcrop_pipelines.sim.season import SeasonLevels
 
 #: Bumped whenever what a record holds or how it is made changes (invalidates caches).
-DATASET_VERSION = 3
+DATASET_VERSION = 4
 #: Simulator sources whose content is part of a cached season's key (a changed simulator never
 #: reuses a season simulated by an older one).
 _SIM_SOURCES = (
@@ -75,71 +77,17 @@ def simulator_fingerprint() -> str:
 
 # --------------------------------------------------------------------------- simulator levels
 
-
-@dataclass(frozen=True)
-class SimLevels:
-    """Wind, falls and occlusion of a simulated season (``None``: the simulator's default).
-
-    Attributes:
-        fruit_move_std_m: per-fruit daily displacement std per axis (simulator: 0.5 mm).
-        plant_move_std_m: whole-plant daily displacement std (moves the tag too; 1.5 mm).
-        p_abscise: probability that a slow grower abscises (0.6).
-        slow_fraction: share of slow growers per cluster (0.2–0.35).
-        occluding_leaves: inclusive range of extra leaves near the spur (0–4).
-    """
-
-    fruit_move_std_m: float | None = None
-    plant_move_std_m: float | None = None
-    p_abscise: float | None = None
-    slow_fraction: tuple[float, float] | None = None
-    occluding_leaves: tuple[int, int] | None = None
-
-    def to_dict(self) -> dict[str, Any]:
-        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
-
-
-DEFAULT_LEVELS = SimLevels()
+#: The simulator's defaults.
+DEFAULT_LEVELS = SeasonLevels()
 #: The benchmark's harder setting: 5× the per-fruit wind, 3× the plant's, every slow grower
 #: falls and more of them, 3–6 occluding leaves.
-HARD_LEVELS = SimLevels(
+HARD_LEVELS = SeasonLevels(
     fruit_move_std_m=0.0025,
     plant_move_std_m=0.0045,
     p_abscise=1.0,
     slow_fraction=(0.35, 0.5),
     occluding_leaves=(3, 6),
 )
-_LEVEL_CONSTANTS = {
-    "fruit_move_std_m": "FRUIT_MOVE_STD_M",
-    "plant_move_std_m": "PLANT_MOVE_STD_M",
-    "p_abscise": "P_ABSCISE",
-    "slow_fraction": "SLOW_FRACTION",
-    "occluding_leaves": "OCCLUDING_LEAVES",
-}
-
-
-@contextlib.contextmanager
-def sim_levels(levels: SimLevels) -> Iterator[None]:
-    """Run a block with the season simulator's constants set to ``levels`` (restored after).
-
-    Raises:
-        RuntimeError: the simulator no longer has one of the constants (it was renamed).
-    """
-    from smallcrop_pipelines.sim import season
-
-    saved: dict[str, Any] = {}
-    try:
-        for key, const in _LEVEL_CONSTANTS.items():
-            value = getattr(levels, key)
-            if value is None:
-                continue
-            if not hasattr(season, const):
-                raise RuntimeError(f"smallcrop_pipelines.sim.season has no {const}: cannot set {key}")
-            saved[const] = getattr(season, const)
-            setattr(season, const, value)
-        yield
-    finally:
-        for const, value in saved.items():
-            setattr(season, const, value)
 
 
 # --------------------------------------------------------------------------- detector / stereo faults
@@ -163,6 +111,30 @@ class DetectionNoise:
         outlier_fraction: share of pixels with a wrong disparity (mismatches: off by a normal
             error of ``outlier_px`` std).
         outlier_px: std of the mismatches' error.
+
+    The faults below model what a detector of another kind than the truth masks does (the
+    classical segmenter; a learned one early in training). They are off by default (then the
+    random draws are exactly those of the light model above, so evaluation sets stay the same);
+    ranges are drawn once per capture, so a training set holds clean and messy captures alike.
+
+    Attributes:
+        extra_miss: range of a further per-capture probability that a detectable fruit is missed.
+        false_positives: range of the mean number of false-positive blobs per capture (Poisson):
+            fruit-sized ellipses on leaves, stems or the background near the cluster.
+        p_split: probability that a fruit's mask is cut in two by a line near its centre; the
+            smaller part becomes a detection of its own (a second detection of one fruit).
+        p_part_flip: probability per capture that a spatial part of the target cluster is
+            classified out of the cluster (a detector that groups the cluster in pieces; now and then all of it).
+        part_flip_share: range of the share of the target fruit in that part.
+        fp_in_cluster: range of the per-capture probability that a false positive is
+            classified in the cluster.
+        score_mean_range: when set, the per-capture mean detection score is drawn from this
+            range (instead of ``score_mean``) and a wrong class does not lower the score (the
+            score is the outline's quality, not the class's confidence).
+        fp_score_drop: false positives score this much lower on average.
+        morph_px: range of the radius (px at 1440 px width) of the erosion / dilation of masks.
+        p_dilate: share of the morphed masks that are dilated (the rest eroded).
+        p_hull: probability that a mask is replaced by its convex hull (polygon outlines).
     """
 
     min_visible_px: float = 60.0
@@ -176,6 +148,54 @@ class DetectionNoise:
     blotch_fraction: tuple[float, float] = (0.0, 0.15)
     outlier_fraction: float = 0.002
     outlier_px: float = 12.0
+    extra_miss: tuple[float, float] = (0.0, 0.0)
+    false_positives: tuple[float, float] = (0.0, 0.0)
+    p_split: float = 0.0
+    p_part_flip: float = 0.0
+    part_flip_share: tuple[float, float] = (0.2, 1.0)
+    fp_in_cluster: tuple[float, float] = (0.0, 0.0)
+    score_mean_range: tuple[float, float] | None = None
+    fp_score_drop: float = 0.15
+    morph_px: tuple[float, float] = (1.0, 1.0)
+    p_dilate: float = 0.5
+    p_hull: float = 0.0
+
+    @property
+    def realistic(self) -> bool:
+        """Whether any of the faults beyond the light model is on."""
+        return (
+            max(self.extra_miss) > 0
+            or max(self.false_positives) > 0
+            or self.p_split > 0
+            or self.p_part_flip > 0
+            or max(self.fp_in_cluster) > 0
+            or self.score_mean_range is not None
+            or self.morph_px != (1.0, 1.0)
+            or self.p_dilate != 0.5
+            or self.p_hull > 0
+        )
+
+
+#: The training faults of the shipped weights: the light model plus those of another detector
+#: (false positives near the cluster, split masks, part of the cluster classified out of it,
+#: lower and per-capture scores, coarser masks), ranges starting at none. Calibrated on the
+#: classical segmenter's detections of seasons 300–301 (never training, validation or
+#: evaluation seeds); see ``assets/association/MODEL_CARD.md``.
+REALISTIC_NOISE = DetectionNoise(
+    extra_miss=(0.0, 0.2),
+    false_positives=(0.0, 3.5),
+    p_split=0.05,
+    p_part_flip=0.3,
+    fp_in_cluster=(0.0, 0.75),
+    score_mean_range=(0.45, 0.8),
+    score_std=0.15,
+    morph_px=(1.0, 3.0),
+    p_mask_morph=0.5,
+    p_dilate=0.6,
+    p_hull=0.3,
+)
+#: Detector-fault models by name (the ``association_model`` asset's ``detector_faults``).
+NOISE_MODELS = {"light": DetectionNoise(), "realistic": REALISTIC_NOISE}
 
 
 def noisy_disparity(
@@ -248,26 +268,13 @@ def centres_in_tag_frame(
     rig: StereoRig,
     T_camera_tag: np.ndarray | None,
 ) -> np.ndarray:
-    """(N, 3) fruit centres in the tag frame as the fruitlet pipeline's ``fruitlet_sizes`` has them:
-    the ellipse centre at the depth of the largest disparity in the window of
-    :func:`~smallcrop_pipelines.fruitlets.sizing.size_detection` (the fruit's near surface).
+    """(N, 3) fruit centres for association in the tag frame: the median 3-D point of each mask's
+    valid disparities (:func:`~smallcrop_pipelines.fruitlets.centres.fruit_centre_camera`, as the
+    pipeline's ``fruitlet_sizes`` has them).
 
-    NaN rows where the tag pose is unknown or the fruit got no disparity.
+    NaN rows where the tag pose is unknown or the fruit got too few valid disparities.
     """
-    from smallcrop_pipelines.fruitlets.sizing import size_detection
-
-    out = np.full((len(detections), 3), np.nan)
-    if T_camera_tag is None or not detections:
-        return out
-    R, t = T_camera_tag[:3, :3], T_camera_tag[:3, 3]
-    for k, det in enumerate(detections):
-        s = size_detection(det, disparity, rig)
-        if not np.isfinite(s.disparity_px) or s.disparity_px + rig.doffs_px <= 0:
-            continue
-        z = rig.depth_m(s.disparity_px)
-        cam = np.array([(s.u_px - rig.cx) * z / rig.fx, (s.v_px - rig.cy) * z / rig.fy, z])
-        out[k] = (cam - t) @ R
-    return out
+    return fruit_centres_tag(detections, disparity, rig, T_camera_tag)
 
 
 @dataclass
@@ -328,8 +335,11 @@ def labelled_capture(
     dets: list[tuple[FruitletDetection, int, bool]] = []
     if detector == "classical":
         dets = _classical_detections(view, objects, fruit_of, disparity, tag, rng)
+    elif noise.realistic:
+        dets = _faulty_detections(view, objects, fruit_of, tag, rng, noise)
     kernel = np.ones((3, 3), np.uint8)
-    for label, oid in sorted(view.label_to_id.items()) if detector == "truth" else ():
+    truth_loop = detector == "truth" and not noise.realistic
+    for label, oid in sorted(view.label_to_id.items()) if truth_loop else ():
         obj = objects.get(oid)
         if obj is None or obj.kind != "fruitlet" or oid not in fruit_of:
             continue
@@ -368,6 +378,135 @@ def labelled_capture(
         np.array([fid for _, fid, _ in dets], dtype=np.int64),
         np.array([t for _, _, t in dets], dtype=bool),
     )
+
+
+def _ellipse_mask(shape, centre, axes, angle_deg) -> np.ndarray:
+    m = np.zeros(shape, dtype=np.uint8)
+    cv2.ellipse(
+        m,
+        (int(round(centre[0])), int(round(centre[1]))),
+        (max(1, int(round(axes[0]))), max(1, int(round(axes[1])))),
+        float(angle_deg),
+        0,
+        360,
+        1,
+        -1,
+    )
+    return m > 0
+
+
+def _faulty_detections(
+    view, objects, fruit_of, tag, rng: np.random.Generator, noise: DetectionNoise
+) -> list[tuple[FruitletDetection, int, bool]]:
+    """Truth masks with the faults of :class:`DetectionNoise` including the realistic ones: misses,
+    split masks, morphed / convex masks, false-positive blobs near the cluster, a part of the
+    cluster classified out of it, class flips, a per-capture score level."""
+    from smallcrop_pipelines.fruitlets.tags import tag_mask
+
+    shape = view.instance_mask.shape
+    f = shape[1] / 1440.0
+    f2 = f * f
+    p_miss = noise.p_miss + rng.uniform(*noise.extra_miss)
+    n_fp = int(rng.poisson(rng.uniform(*noise.false_positives)))
+    p_fp_in = rng.uniform(*noise.fp_in_cluster)
+    score_mean = noise.score_mean if noise.score_mean_range is None else rng.uniform(*noise.score_mean_range)
+    flip_drop = 0.25 if noise.score_mean_range is None else 0.0
+
+    def score(mean: float) -> float:
+        return float(np.clip(rng.normal(mean, noise.score_std), 0.35, 1.0))
+
+    # (mask, fruit id, target, is_false_positive)
+    items: list[tuple[np.ndarray, int, bool, bool]] = []
+    for label, oid in sorted(view.label_to_id.items()):
+        obj = objects.get(oid)
+        if obj is None or obj.kind != "fruitlet" or oid not in fruit_of:
+            continue
+        mask = view.instance_mask == label
+        area = int(mask.sum())
+        if area < noise.min_visible_px * f2 or rng.random() < p_miss:
+            continue
+        target = bool(obj.target)
+        if rng.random() < noise.p_split and area >= 4 * noise.min_visible_px * f2:
+            ys, xs = np.nonzero(mask)
+            cx, cy = xs.mean(), ys.mean()
+            r = np.sqrt(area / np.pi)
+            a = rng.uniform(0, np.pi)
+            off = rng.uniform(0.1, 0.6) * r
+            side = (xs - cx) * np.cos(a) + (ys - cy) * np.sin(a) > off
+            if 0 < side.sum() < area:
+                part = np.zeros(shape, dtype=bool)
+                part[ys[side], xs[side]] = True
+                mask = mask & ~part
+                if part.sum() >= noise.min_visible_px * f2:
+                    items.append((part, -int(rng.integers(1, 2**62)), False, True))
+        if rng.random() < noise.p_mask_morph:
+            radius = max(1, int(round(rng.uniform(*noise.morph_px) * f)))
+            kernel = np.ones((2 * radius + 1, 2 * radius + 1), np.uint8)
+            op = cv2.dilate if rng.random() < noise.p_dilate else cv2.erode
+            morphed = op(mask.astype(np.uint8), kernel) > 0
+            if morphed.sum() >= 0.5 * mask.sum():
+                mask = morphed
+        if rng.random() < noise.p_hull:
+            pts = cv2.findNonZero(mask.astype(np.uint8))
+            if pts is not None and len(pts) >= 3:
+                hull = np.zeros(shape, dtype=np.uint8)
+                cv2.fillConvexPoly(hull, cv2.convexHull(pts), 1)
+                mask = hull > 0
+        items.append((mask, fruit_of[oid], target, False))
+
+    # false positives: fruit-sized ellipses centred on non-fruit surfaces near the cluster
+    if n_fp:
+        fruit_px = np.isin(view.instance_mask, [k for k, v in view.label_to_id.items() if v in fruit_of])
+        radii = [np.sqrt(m.sum() / np.pi) for m, _, _, fp in items if not fp]
+        r_ref = float(np.median(radii)) if radii else 15.0 * f
+        targets = [m for m, _, t, fp in items if t and not fp]
+        anchor = np.any(targets, axis=0) if targets else tag_mask(tag, shape, margin=0.0)
+        ys, xs = np.nonzero(anchor)
+        pad = 4.0 * r_ref
+        x0, x1 = int(max(0, xs.min() - pad)), int(min(shape[1], xs.max() + pad + 1))
+        y0, y1 = int(max(0, ys.min() - pad)), int(min(shape[0], ys.max() + pad + 1))
+        banned = tag_mask(tag, shape, margin=0.3)
+        region = np.zeros(shape, dtype=bool)
+        region[y0:y1, x0:x1] = True
+        cand_y, cand_x = np.nonzero(region & ~fruit_px & ~banned)
+        taken = np.zeros(shape, dtype=bool)
+        for m, _, _, _ in items:
+            taken |= m
+        for _ in range(n_fp if cand_x.size else 0):
+            k = int(rng.integers(cand_x.size))
+            r = r_ref * rng.uniform(0.6, 1.5)
+            axes = (r, r * rng.uniform(0.7, 1.0))
+            blob = _ellipse_mask(shape, (cand_x[k], cand_y[k]), axes, rng.uniform(0, 180)) & ~banned & ~taken
+            if blob.sum() < noise.min_visible_px * f2:
+                continue
+            taken |= blob
+            items.append((blob, -int(rng.integers(1, 2**62)), False, True))
+
+    # classes: a part of the target cluster out of it, then independent flips
+    in_cluster = [t for _, _, t, _ in items]
+    target_idx = [k for k, (_, _, t, fp) in enumerate(items) if t and not fp]
+    if len(target_idx) >= 2 and rng.random() < noise.p_part_flip:
+        a = rng.uniform(0, 2 * np.pi)
+        proj = []
+        for k in target_idx:
+            ys, xs = np.nonzero(items[k][0])
+            proj.append(xs.mean() * np.cos(a) + ys.mean() * np.sin(a))
+        n_out = int(np.clip(round(rng.uniform(*noise.part_flip_share) * len(target_idx)), 1, len(target_idx)))
+        for j in np.argsort(proj)[len(target_idx) - n_out :]:
+            in_cluster[target_idx[j]] = False
+    out: list[tuple[FruitletDetection, int, bool]] = []
+    for k, (mask, fid, target, fp) in enumerate(items):
+        if fp:
+            cls = bool(rng.random() < p_fp_in)
+            sc = score(score_mean - noise.fp_score_drop)
+        else:
+            flip = rng.random() < noise.p_class_flip
+            cls = in_cluster[k] != flip
+            sc = score(score_mean - (flip_drop if flip else 0.0))
+        if not mask.any():
+            continue
+        out.append((FruitletDetection.from_full_mask(mask, sc, cls), fid, target))
+    return out
 
 
 def _classical_detections(
@@ -587,7 +726,7 @@ class SeasonSpec:
     days: tuple[str, ...]
     width: int
     height: int
-    levels: SimLevels = DEFAULT_LEVELS
+    levels: SeasonLevels = DEFAULT_LEVELS
     noise: DetectionNoise = DetectionNoise()
     detector: str = "truth"
     disparity: str = "sgbm"
@@ -616,14 +755,18 @@ def labelled_season(spec: SeasonSpec) -> Iterator[LabelledCapture]:
     from smallcrop_pipelines.sim.season import iter_fruitlet_season
 
     rng = np.random.default_rng([spec.seed, 77])
-    with sim_levels(spec.levels):
-        caps = iter_fruitlet_season(
-            n_clusters=spec.n_clusters, days=spec.days, seed=spec.seed, width=spec.width, height=spec.height
-        )
-        for cap in caps:
-            lab = labelled_capture(cap, rng, spec.noise, spec.detector, spec.disparity)
-            if lab is not None:
-                yield lab
+    caps = iter_fruitlet_season(
+        n_clusters=spec.n_clusters,
+        days=spec.days,
+        seed=spec.seed,
+        width=spec.width,
+        height=spec.height,
+        levels=spec.levels,
+    )
+    for cap in caps:
+        lab = labelled_capture(cap, rng, spec.noise, spec.detector, spec.disparity)
+        if lab is not None:
+            yield lab
 
 
 def season_records(spec: SeasonSpec, cache_dir: str | os.PathLike[str] | None = None) -> list[CaptureRecord]:
@@ -683,7 +826,7 @@ def truth_partners(
 #: Capture days of the training seasons: the thesis's Day 1, 4, 6 and 8.
 SEASON_DAYS = ("2024-05-18", "2024-05-21", "2024-05-23", "2024-05-25")
 #: Between the simulator's defaults and :data:`HARD_LEVELS`.
-MEDIUM_LEVELS = SimLevels(
+MEDIUM_LEVELS = SeasonLevels(
     fruit_move_std_m=0.0013,
     plant_move_std_m=0.003,
     p_abscise=0.8,

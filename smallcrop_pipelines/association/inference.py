@@ -22,17 +22,19 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from smallcrop_pipelines.association import DEFAULT_MATCH_THRESHOLD
+from smallcrop_pipelines.association import DEFAULT_MATCH_THRESHOLD, DEFAULT_PAIR_RULE
 from smallcrop_pipelines.association.features import NodeArrays, observation_nodes
 from smallcrop_pipelines.association.gnn import AttentionalAssociationNet, mutual_matches
 from smallcrop_pipelines.association.train import collate, file_sha256, load_weights, resolve_device
 from smallcrop_pipelines.fruitlets.association import CaptureObservation
 
-#: Which mutual-best pairs are kept: "either" (at least one detection in the cluster, the default),
-#: "both" (both in the cluster: the thesis's rule — a fruitlet whose class is wrong on one day then
-#: cannot be tracked across it), "all" (any class).
+#: Which mutual-best pairs are kept: "all" (any class, the default: a detector's cluster class is
+#: often wrong — the classical segmenter puts ~16 % of the cluster's fruit out of it — and the
+#: network is trained with such faults), "either" (at least one detection in the cluster), "both"
+#: (both in the cluster: the thesis's rule — a fruitlet whose class is wrong on one day then
+#: cannot be tracked across it). "all" scored at least as well as "either" on every development
+#: set (seeds 300–303: truth masks at the default and hard settings, classical detections).
 PAIR_RULES = ("either", "both", "all")
-DEFAULT_PAIR_RULE = "either"
 #: Pairs whose tag-frame centres are farther apart than this are never matched (a loose sanity
 #: gate: the Hungarian baseline's is 8 mm; fruit hang 1–2 cm apart and move a few mm a day).
 DEFAULT_GATE_M = 0.03

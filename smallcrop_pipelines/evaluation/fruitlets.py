@@ -401,6 +401,71 @@ def vision_growth(sizes: pd.DataFrame, tracks: pd.DataFrame) -> pd.DataFrame:
     return growth_model.growth_tables(measurements, "vision")[1]
 
 
+#: Steps of :func:`abscise_budget`, from the truth to the pipeline.
+BUDGET_STEPS = ("truth", "tracked_truth_sizes", "tracked_vision_sizes", "vision")
+
+
+def abscise_budget(
+    joined: pd.DataFrame, tracks: pd.DataFrame, truth: pd.DataFrame, vision_summary: pd.DataFrame
+) -> pd.DataFrame:
+    """Where the vision abscise percent departs from the truth's, step by step, per day pair.
+
+    Greene's model (MFG and abscise percent) on four sets of measurements:
+
+    * ``truth``: every in-cluster fruit present on both days, true sizes (what calipers give);
+    * ``tracked_truth_sizes``: only the in-cluster fruit the pipeline detected *and* tracked
+      correctly on both days (the detection's track is its fruit's majority track), true sizes —
+      the effect of which fruit the pipeline sees;
+    * ``tracked_vision_sizes``: the same detections with the pipeline's sizes — the effect of the
+      size error;
+    * ``vision``: the pipeline's ``growth_summary`` — adds false positives, misclassified and
+      mis-associated detections.
+
+    Returns:
+        One row per (start_day, end_day) with ``<step>_n`` and ``<step>_ap`` for each step.
+    """
+    tr = tracks.copy()
+    tr["day"] = _days(tr["day"])
+    tr["capture"] = _capture_names(tr["capture"])
+    tr["detection_id"] = tr["detection_id"].astype("Int64")
+    m = joined[
+        joined["fruit_id"].notna() & joined["detection_id"].notna() & joined["in_cluster_truth"].eq(True)
+    ]
+    m = m.merge(tr[["day", "capture", "detection_id", "track_id"]], on=["day", "capture", "detection_id"])
+    majority = m.groupby("track_id")["fruit_id"].agg(lambda v: v.value_counts().index[0])
+    ok = m[m["fruit_id"].to_numpy() == majority.reindex(m["track_id"]).to_numpy()]
+    ok = ok.merge(truth[["day", "capture", "fruit_id", "tag_id"]].astype({"fruit_id": "Int64"}), how="left")
+
+    def summary(diameter: str) -> pd.DataFrame:
+        values = ok[np.isfinite(ok[diameter].to_numpy(dtype=float))]
+        measurements = pd.DataFrame(
+            {
+                "track_id": values["fruit_id"].astype(str),
+                "tag_id": values["tag_id"].astype("int64"),
+                "day": values["day"],
+                "diameter_mm": values[diameter].astype(float),
+            }
+        )
+        return growth_model.growth_tables(measurements, "vision")[1]
+
+    sets = {
+        "truth": truth_growth(truth),
+        "tracked_truth_sizes": summary("diameter_mm_truth"),
+        "tracked_vision_sizes": summary("diameter_mm_det"),
+        "vision": vision_summary[vision_summary["source"] == "vision"]
+        if "source" in vision_summary.columns
+        else vision_summary,
+    }
+    out: pd.DataFrame | None = None
+    for step, frame in sets.items():
+        f = frame[["start_day", "end_day", "n_fruitlets", "abscise_percent"]].copy()
+        f["start_day"], f["end_day"] = _days(f["start_day"]), _days(f["end_day"])
+        f = f.rename(columns={"n_fruitlets": f"{step}_n", "abscise_percent": f"{step}_ap"})
+        f[f"{step}_ap"] = pd.to_numeric(f[f"{step}_ap"], errors="coerce").astype(float)
+        out = f if out is None else out.merge(f, on=["start_day", "end_day"], how="outer")
+    return out.sort_values(["start_day", "end_day"]).reset_index(drop=True)
+
+
 def growth_comparison(truth_summary: pd.DataFrame, vision_summary: pd.DataFrame) -> pd.DataFrame:
     """Per day pair: kept fruit, MFG and abscise percent of the truth and of vision, side by side."""
     cols = ["start_day", "end_day", "n_fruitlets", "n_missing", "mfg_mm", "abscise_percent"]
@@ -440,6 +505,8 @@ class FruitletEvaluation:
     association: dict[str, float]
     growth: pd.DataFrame
     notes: list[str] = field(default_factory=list)
+    #: :func:`abscise_budget`: the abscise percent from the truth to the pipeline, step by step.
+    budget: pd.DataFrame | None = None
 
 
 def evaluate(
@@ -481,4 +548,5 @@ def evaluate(
         association=association_metrics(joined, tracks, days),
         growth=growth_comparison(truth_growth(t), growth_summary),
         notes=notes,
+        budget=abscise_budget(joined, tracks, t, growth_summary) if len(tracks) else None,
     )

@@ -8,20 +8,45 @@ simulator, flash captures). Steps, with every scale derived from the rig and the
    give the blob radii ``r`` (px) to search.
 2. **Candidates.** The scale-normalised determinant of the Hessian (``σ⁴·det H`` of the
    luminance, ``σ = r/√2``) responds to round blobs, not to stems or leaf edges (ridges have one
-   flat direction, so ``det H ≈ 0``); local maxima in space and scale above ``min_blob`` are
-   candidates (large scales are computed on a downsampled image).
-3. **Boundary.** From each candidate centre, ``n_rays`` rays sample shading-invariant colour
-   features (chromaticity and log brightness, :func:`_shading_invariant`); the boundary on a
-   ray is the sub-pixel middle of the largest outward step of the distance to the fruit's own
-   colour (median of its inner disc). A boundary point is **occluded** when the
+   flat direction, so ``det H ≈ 0``); local maxima in space above ``min_blob`` are candidates.
+   Scales run on a 2^k pyramid, each level blurred incrementally. Not traced: near-duplicates
+   of an earlier candidate at a similar scale, candidates whose centre's largest disparity is
+   off the cluster's depth, and candidates without a single disparity at the cluster's depth in
+   their whole search square (they could be neither placed nor sized).
+3. **Boundary.** All candidates of one scale are traced at once (one ``cv2.remap``). From each
+   centre, ``n_rays`` rays sample shading-invariant colour features (chromaticity and log
+   brightness, :func:`_shading_invariant`); the boundary on a ray is the sub-pixel middle of
+   the largest outward step of the distance to the fruit's own colour (median of its inner
+   disc). A first pass on every third ray drops candidates with an edge on fewer than
+   ``coarse_unoccluded`` of them (most texture blobs); where the full pass samples at the same
+   step, its rays are reused. A boundary point is **occluded** when the
    disparity just outside it is nearer than the fruit (something in front), or the ray leaves
-   the image; occluded points bound the visible mask but are not used for the size.
+   the image, or it has no edge; occluded points bound the visible mask but are not used for
+   the size.
 4. **Fit and checks.** ``cv2.fitEllipse`` on the unoccluded boundary points, refitted without
-   points that fall well inside the ellipse (an occluder of the fruit's own depth); the candidate
-   is kept when its diameter is physical, the ellipse is round enough and its boundary is sharp
-   and consistent (these make the score).
+   the points off it by more than edge noise and a fruitlet's out-of-roundness
+   (``stray_px``/``stray_fraction``: inside, an occluder of the fruit's own depth; outside,
+   something of its colour beyond it, a touching fruit or a stem); the candidate is kept when
+   its diameter is physical, the ellipse is round enough (``min_axis_ratio``), its boundary is
+   sharp and consistent (these make the score), SGBM matched at least ``min_valid_disparity``
+   of its inner mask (a lit fruit's skin is matched; the shadow between fruit is not), and its
+   **depth bump** is a sphere's: the disparity of its centre over its rim (:func:`_depth_bump`)
+   is ``min_bump_ratio``..``max_bump_ratio`` of what a sphere of its diameter at its depth
+   gives (leaves and texture blobs are flat). A detection whose sphere's centre lies inside a
+   better one's sphere, or holds its centre, is dropped (:func:`_drop_nested`: a blush patch of
+   a fruit, a blob over two fruit).
 5. **Cluster class.** Detections are grouped in 3-D by single linkage (``cluster_link_m``); the
-   group holding the detection nearest the tag is the tagged cluster (``in_cluster``).
+   group holding the detection nearest the tag, among those with a disparity of their own, is
+   the tagged cluster (``in_cluster``; a detection without one was only put at the tag's depth,
+   so it neither picks the cluster nor is in it). Its members over ``max_cluster_size_ratio``
+   times the group's median diameter are dropped (one cluster is one growth stage).
+
+Measured with ``benchmarks/detection.py --compare`` on the development seasons (seeds 101, 202,
+303, 404; 6 clusters × days 1 and 8; 48 captures, 179 target fruit) against the committed
+version in the same run: target recall 92.7 % (90.5 %), in-cluster precision 89.6 % (76.4 %),
+precision 84.0 % (67.2 %), class accuracy 84.4 % (80.9 %), size MAE 0.37 mm (0.39), size-error
+std 0.40 mm (0.45), 0.34 s per capture (1.03 s) on a loaded 2-core machine. On seeds 505, 606,
+707, 808: target recall 95.9 % (95.2 %), in-cluster precision 89.7 % (73.0 %).
 
 The visible mask is the polygon through all boundary points; the sizing stage fits its
 ellipse on the unoccluded part only (:attr:`ClassicalFruit.fit_points`).
@@ -64,8 +89,23 @@ class ClassicalParams:
     min_edge_step: float = 3.0
     #: Minimum share of rays with an unoccluded boundary point to size a fruit.
     min_unoccluded: float = 0.35
-    #: Minimum minor/major axis ratio of a fruit's ellipse.
-    min_axis_ratio: float = 0.6
+    #: Candidates with an unoccluded edge on fewer than this share of every third ray are not
+    #: traced further (below :attr:`min_unoccluded` by the sampling error of 24 rays, ±0.1 at
+    #: 0.35; 0.2 and 0.3 give the same detections on the development seasons, 0.3 is faster).
+    coarse_unoccluded: float = 0.3
+    #: Minimum minor/major axis ratio of a fruit's ellipse: a fruitlet's silhouette has at least
+    #: 0.8 (:data:`~smallcrop_pipelines.fruitlets.sizing.MIN_AXIS_RATIO`), less the scatter of an
+    #: ellipse fitted to a partial (35–60 %) outline.
+    min_axis_ratio: float = 0.7
+    #: Minimum share of a fruit's inner mask (``ρ < 0.7``) with a valid disparity (when it has
+    #: any): SGBM matches the lit, textured skin of a fruit (development seasons: 90 % of the
+    #: target fruit have ≥ 0.8 of their mask matched), not the shadows between fruit or a
+    #: texture-less backdrop. (0.5 and 0.7 lost target fruit partly hidden by leaves.)
+    min_valid_disparity: float = 0.3
+    #: Boundary points farther than this (px), or :attr:`stray_fraction` of the radius, from the
+    #: first ellipse are refitted without (edge noise ~1 px; a fruitlet is round to a few %).
+    stray_px: float = 1.5
+    stray_fraction: float = 0.08
     #: A boundary point is occluded when the disparity just outside it exceeds the fruit's
     #: maximum disparity by more than this (px).
     occluder_margin_px: float = 1.5
@@ -74,6 +114,19 @@ class ClassicalParams:
     rms_scale: float = 0.07
     #: Detections with a lower score are dropped.
     min_score: float = 0.35
+    #: A fruit's centre must stand out of its rim in disparity by at least this share of what a
+    #: sphere of its size at its depth gives (:func:`_depth_bump`), less :attr:`bump_noise_px`:
+    #: leaves and texture blobs are flat. (Measured on development seasons: fruit 0.5–1.5 of the
+    #: sphere's bump, median 1.0.)
+    min_bump_ratio: float = 0.3
+    #: ... and by at most this share plus ``8 bump_noise_px`` (more: something in front of it).
+    max_bump_ratio: float = 4.0
+    #: Noise of the difference of two disparity medians (px; SGBM at half resolution).
+    bump_noise_px: float = 0.25
+    #: In-cluster detections more than this times the median diameter of their cluster's
+    #: detections (with at least 3 of them) are dropped: the fruitlets of one cluster are of one
+    #: growth stage (their diameters differ by well under 2×).
+    max_cluster_size_ratio: float = 2.0
     #: Fruit centres closer than this (metres) belong to one cluster (single linkage).
     cluster_link_m: float = 0.025
 
@@ -88,6 +141,10 @@ class ClassicalFruit:
     occluded: np.ndarray  # (n_rays,) bool
     ellipse: tuple  # cv2.fitEllipse result on the unoccluded points
     disparity_px: float
+    #: Disparity of the fruit's centre over its rim (px) as measured, and as a sphere of the
+    #: fruit's size at its depth would give it (:func:`_depth_bump`); NaN when not measurable.
+    bump_px: float = float("nan")
+    bump_expected_px: float = float("nan")
 
     @property
     def fit_points(self) -> np.ndarray:
@@ -105,66 +162,103 @@ def _shading_invariant(image: np.ndarray) -> np.ndarray:
     brightness edge lies well inside the silhouette. Its chromaticity (r, g of normalised RGB)
     stays the fruit's own up to the limb; brightness enters only through its logarithm, which
     still separates a fruit from a black background. Units: 100 per unit of chromaticity,
-    25 per e-fold of brightness (1 unit ≈ a few noise std on a mid-grey pixel).
+    :data:`BRIGHTNESS_WEIGHT` per e-fold of brightness (1 unit ≈ a few noise std on a mid-grey
+    pixel).
     """
     rgb = cv2.GaussianBlur(image.astype(np.float32), (0, 0), 1.0)
-    total = rgb.sum(axis=2) + 30.0  # + 30 DN: chromaticity of near-black pixels is noise
-    out = np.empty(rgb.shape, dtype=np.float32)
-    out[..., 0] = 100.0 * rgb[..., 0] / total
-    out[..., 1] = 100.0 * rgb[..., 1] / total
-    out[..., 2] = BRIGHTNESS_WEIGHT * np.log(total / 30.0)
+    # r, g and r + g + b + 30 DN in one pass (+ 30 DN: chromaticity of near-black pixels is noise)
+    m = np.array([[1, 0, 0, 0], [0, 1, 0, 0], [1, 1, 1, 30]], np.float32)
+    out = cv2.transform(rgb, m)
+    total = out[..., 2].copy()
+    inv = np.float32(100.0) / total
+    out[..., 0] *= inv
+    out[..., 1] *= inv
+    out[..., 2] = cv2.log(total * np.float32(1.0 / 30.0)).reshape(total.shape) * np.float32(BRIGHTNESS_WEIGHT)
     return out
 
 
-def _lab(image: np.ndarray) -> np.ndarray:
-    lab = cv2.cvtColor(image, cv2.COLOR_RGB2LAB).astype(np.float32)
-    lab[..., 0] *= 100.0 / 255.0
-    lab[..., 1:] -= 128.0
-    return cv2.GaussianBlur(lab, (0, 0), 1.0)
+def _luminance(image: np.ndarray) -> np.ndarray:
+    """(H, W) float32 CIE L* (0..100), lightly blurred: the image the blob detector runs on."""
+    grey = cv2.cvtColor(image, cv2.COLOR_RGB2LAB)[..., 0].astype(np.float32) * np.float32(100.0 / 255.0)
+    return cv2.GaussianBlur(grey, (0, 0), 1.0)
 
 
-def _doh(grey: np.ndarray, sigma: float) -> np.ndarray:
-    g = cv2.GaussianBlur(grey, (0, 0), sigma)
+#: Smallest DoH scale (px of its pyramid level): 3×3 derivatives of a Gaussian this wide are
+#: still within a few % of the continuous ones.
+MIN_LEVEL_SIGMA = 3.0
+
+
+def _doh(g: np.ndarray, sigma: float) -> np.ndarray:
+    """Scale-normalised determinant of the Hessian of ``g`` (already blurred by ``sigma``)."""
     gxx = cv2.Sobel(g, cv2.CV_32F, 2, 0, ksize=3)
     gyy = cv2.Sobel(g, cv2.CV_32F, 0, 2, ksize=3)
     gxy = cv2.Sobel(g, cv2.CV_32F, 1, 1, ksize=3) * 0.25  # Sobel 1,1 (ksize 3) is 4× the mixed derivative
-    return (sigma**4) * (gxx * gyy - gxy * gxy)
+    return np.float32(sigma**4) * (gxx * gyy - gxy * gxy)
 
 
-def _candidates(grey: np.ndarray, radii_px: np.ndarray, min_blob: float, exclude: np.ndarray) -> list:
-    """(x, y, r, response) of spatial DoH maxima at every scale, strongest first.
+def _candidates(grey: np.ndarray, radii_px: np.ndarray, min_blob: float, exclude: np.ndarray) -> np.ndarray:
+    """(K, 4) rows ``x, y, r, response`` of spatial DoH maxima at every scale, strongest first.
 
     (Keeping only maxima across scale too lost about 7 % of the fruit found: the scale whose
     DoH peaks is not always one the boundary search can start from; near-duplicates are
-    skipped in :func:`segment_fruitlets` instead.)
+    skipped in :func:`segment_fruitlets` instead.) Scales run on a pyramid (factors 2^k, the
+    largest that keeps ``sigma >=`` :data:`MIN_LEVEL_SIGMA` px on its level), each level blurred
+    incrementally from the previous scale's blur.
     """
-    contrast = float(np.percentile(grey, 99) - np.percentile(grey, 1)) or 1.0
+    contrast = float(np.percentile(grey[::4, ::4], 99) - np.percentile(grey[::4, ::4], 1)) or 1.0
     h, w = grey.shape
-    maps = []
+    raw = {1: grey}  # factor -> grey area-downsampled by it
+    levels: dict[int, list] = {}  # factor -> [image blurred so far, its sigma (level px)]
+    out = []
     for r in radii_px:
         sigma = r / math.sqrt(2.0)
-        f = max(1, int(sigma // 3))  # keep sigma >= 3 px on the working image
-        small = grey if f == 1 else cv2.resize(grey, (w // f, h // f), interpolation=cv2.INTER_AREA)
-        resp = _doh(small, sigma / f) / (contrast * contrast)
-        maps.append((f, resp))
-    out = []
-    for s_idx, (f, resp) in enumerate(maps):
-        sigma = radii_px[s_idx] / math.sqrt(2.0)
-        win = max(3, int(2 * (sigma / f)) | 1)
+        f = 1
+        while 2 * f <= sigma / MIN_LEVEL_SIGMA and min(h, w) // (2 * f) >= 16:
+            f *= 2
+        while f not in raw:
+            top = max(raw)
+            src = raw[top]
+            raw[2 * top] = cv2.resize(
+                src, (src.shape[1] // 2, src.shape[0] // 2), interpolation=cv2.INTER_AREA
+            )
+        if f not in levels:
+            levels[f] = [raw[f], 0.0]
+        img, have = levels[f]
+        s = sigma / f
+        if s > have:
+            img = cv2.GaussianBlur(img, (0, 0), math.sqrt(s * s - have * have))
+            levels[f] = [img, s]
+        resp = _doh(img, s) / np.float32(contrast * contrast)
+        win = max(3, int(2 * s) | 1)
         peaks = (resp == cv2.dilate(resp, np.ones((win, win), np.uint8))) & (resp > min_blob)
         ys, xs = np.nonzero(peaks)
-        for y, x in zip(ys.tolist(), xs.tolist(), strict=True):
-            X, Y = (x + 0.5) * f - 0.5, (y + 0.5) * f - 0.5
-            xi, yi = int(round(X)), int(round(Y))
-            if not (0 <= xi < w and 0 <= yi < h) or exclude[yi, xi]:
-                continue
-            out.append((X, Y, float(radii_px[s_idx]), float(resp[y, x])))
-    out.sort(key=lambda c: -c[3])
-    return out
+        X, Y = (xs + 0.5) * f - 0.5, (ys + 0.5) * f - 0.5
+        xi, yi = np.round(X).astype(int), np.round(Y).astype(int)
+        ok = (xi >= 0) & (xi < w) & (yi >= 0) & (yi < h)
+        ok[ok] = ~exclude[yi[ok], xi[ok]]
+        out.append(np.column_stack([X[ok], Y[ok], np.full(ok.sum(), float(r)), resp[ys[ok], xs[ok]]]))
+    cands = np.concatenate(out) if out else np.zeros((0, 4))
+    return cands[np.argsort(-cands[:, 3], kind="stable")]
+
+
+#: Width of the maps handed to ``cv2.remap`` (it takes at most 32767 rows or columns).
+_REMAP_WIDTH = 4096
 
 
 def _sample(img: np.ndarray, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
-    return cv2.remap(img, xs.astype(np.float32), ys.astype(np.float32), cv2.INTER_LINEAR, borderValue=np.nan)
+    """Bilinear samples of ``img`` at any-shaped ``xs, ys`` (NaN outside the image)."""
+    shape = xs.shape
+    n = xs.size
+    rows = max(1, -(-n // _REMAP_WIDTH))
+    width = min(n, _REMAP_WIDTH) if n else 1
+    mx = np.zeros(rows * width, np.float32)
+    my = np.zeros(rows * width, np.float32)
+    mx[:n], my[:n] = xs.ravel(), ys.ravel()
+    out = cv2.remap(
+        img, mx.reshape(rows, width), my.reshape(rows, width), cv2.INTER_LINEAR, borderValue=np.nan
+    )
+    channels = () if img.ndim == 2 else (img.shape[2],)
+    return out.reshape(rows * width, *channels)[:n].reshape(*shape, *channels)
 
 
 def _fit_ellipse(points: np.ndarray) -> tuple | None:
@@ -188,66 +282,226 @@ def _ellipse_radial_residual(e: tuple, points: np.ndarray) -> np.ndarray:
     return (rho - 1.0) * 0.25 * (a + b)
 
 
-def _trace(lab, disparity, x, y, r, params, shape):
-    """Boundary of one candidate; returns None or (boundary, occluded, step_de, fruit_disp).
+@dataclass
+class _Traced:
+    """Boundaries of N candidates of one radius (arrays over candidates first)."""
 
-    On each ray the colour distance to the fruit's colour (median of its inner disc) is sampled
-    every 0.5 px; the boundary is where the step ``mean(outside 3 px) - mean(inside 3 px)`` is
-    largest over ``0.5 r .. 1.9 r``, refined to the sub-pixel crossing of the half level between
-    the two means (unbiased for a blurred step edge).
+    boundary: np.ndarray  # (N, n, 2) x, y
+    occluded: np.ndarray  # (N, n) bool
+    step: np.ndarray  # (N, n) feature step at the boundary
+    fruit_d: np.ndarray  # (N,) largest disparity over the inner disc (NaN: none)
+    ok: np.ndarray  # (N,) False where the inner disc had too few samples
+
+
+def _ray_step(r: float) -> float:
+    """Sampling step along a ray of a candidate of radius ``r`` px (finer for small fruit)."""
+    return float(np.clip(r / 20.0, 0.5, 1.0))
+
+
+def _merge_rays(a: _Traced, keep: np.ndarray, rays_a: np.ndarray, b: _Traced, rays_b: np.ndarray, n: int):
+    """One :class:`_Traced` over all ``n`` rays from the rows ``keep`` of ``a`` (rays ``rays_a``)
+    and ``b`` (rays ``rays_b``, the same candidates). The occlusion flags of each part were set
+    against its own fruit disparity (the largest over its rays), at most the merged one: a
+    boundary point is then flagged a little more readily, never less."""
+    N = len(b.fruit_d)
+    boundary = np.empty((N, n, 2))
+    occluded = np.empty((N, n), dtype=bool)
+    step = np.empty((N, n), dtype=a.step.dtype)
+    for src, rows, rays in ((a, keep, rays_a), (b, slice(None), rays_b)):
+        boundary[:, rays] = src.boundary[rows]
+        occluded[:, rays] = src.occluded[rows]
+        step[:, rays] = src.step[rows]
+    fruit_d = np.fmax(a.fruit_d[keep], b.fruit_d)  # largest disparity over both sets of rays
+    return _Traced(boundary, occluded, step, fruit_d, a.ok[keep] & b.ok)
+
+
+def _trace(
+    features, disparity, xs, ys, r, params, shape, rays=None, ref=None, step=None
+) -> tuple[_Traced, np.ndarray]:
+    """Boundaries of candidates ``(xs[i], ys[i])`` of radius ``r``, all at once.
+
+    On each ray the feature distance to the fruit's colour (median of its inner disc) is
+    sampled every ``step`` px (default :func:`_ray_step`); the boundary is where the step
+    ``mean(outside 3 px) - mean(inside 3 px)`` is largest over ``0.5 r .. 1.9 r``, refined to the
+    sub-pixel crossing of the half level between the two means (unbiased for a blurred step edge).
+    ``rays`` picks ray indices out of ``n_rays`` (default all); ``ref`` (N, 3) gives the fruit
+    colours (default: measured). Returns the boundaries and the fruit colours.
     """
     h, w = shape
-    n = params.n_rays
-    step = 0.5
-    theta = np.arange(n) * (2 * np.pi / n)
-    t = np.arange(0.2 * r, 1.9 * r + 4.0, step)
-    cos, sin = np.cos(theta)[:, None], np.sin(theta)[:, None]
-    colours = _sample(lab, x + cos * t[None, :], y + sin * t[None, :])  # (n, T, 3)
-    inner = t <= 0.45 * r
-    core = colours[:, inner].reshape(-1, 3)
-    core = core[np.isfinite(core).all(axis=1)]
-    if len(core) < 8:
-        return None
-    ref = np.median(core, axis=0)
-    dist = np.linalg.norm(colours - ref, axis=2)  # (n, T) feature distance to the fruit colour
-    dist = np.where(np.isfinite(dist), dist, 100.0)  # outside the image: far from any colour
+    theta = (np.arange(params.n_rays) if rays is None else np.asarray(rays)) * (2 * np.pi / params.n_rays)
+    n = len(theta)
+    N = len(xs)
+    step = _ray_step(r) if step is None else step
+    t = np.arange(0.2 * r, 1.9 * r + 4.0, step, dtype=np.float32)
+    T = len(t)
+    cos, sin = np.cos(theta).astype(np.float32), np.sin(theta).astype(np.float32)
+    X = xs.astype(np.float32)[:, None, None] + cos[None, :, None] * t[None, None, :]
+    Y = ys.astype(np.float32)[:, None, None] + sin[None, :, None] * t[None, None, :]
+    colours = _sample(features, X, Y)  # (N, n, T, 3)
+    if ref is None:
+        inner = t <= 0.45 * r
+        core = colours[:, :, inner].reshape(N, -1, 3)
+        finite = np.isfinite(core).all(axis=2)
+        ok = finite.sum(axis=1) >= 8
+        if finite.all():
+            ref = np.median(core, axis=1)
+        else:
+            ref = np.nanmedian(np.where(finite[..., None], core, np.nan), axis=1)
+        ref = np.where(np.isfinite(ref), ref, 0.0).astype(np.float32)
+    else:
+        ok = np.ones(N, dtype=bool)
+    diff = colours - ref[:, None, None, :]
+    dist = np.sqrt(np.einsum("abcd,abcd->abc", diff, diff))  # (N, n, T) distance to the fruit colour
+    dist = np.where(np.isfinite(dist), dist, np.float32(100.0))  # outside the image: far from any colour
     k = int(round(3.0 / step))
-    csum = np.concatenate([np.zeros((n, 1)), np.cumsum(dist, axis=1)], axis=1)
-    idx = np.arange(k, len(t) - k)  # boundary between samples i-1 and i
-    inside = (csum[:, idx] - csum[:, idx - k]) / k
-    outside = (csum[:, idx + k] - csum[:, idx]) / k
+    csum = np.concatenate([np.zeros((N, n, 1), np.float32), np.cumsum(dist, axis=2)], axis=2)
+    idx = np.arange(k, T - k)  # boundary between samples i-1 and i
+    inside = (csum[:, :, idx] - csum[:, :, idx - k]) / k
+    outside = (csum[:, :, idx + k] - csum[:, :, idx]) / k
     contrast = outside - inside
     allowed = (t[idx] >= 0.5 * r) & (t[idx] <= 1.9 * r)
-    contrast = np.where(allowed[None, :], contrast, -np.inf)
-    best = np.argmax(contrast, axis=1)
-    rows = np.arange(n)
-    step_de = contrast[rows, best]
+    contrast = np.where(allowed[None, None, :], contrast, -np.inf)
+    best = np.argmax(contrast, axis=2)  # (N, n)
+    take = best[..., None]
+    step_de = np.take_along_axis(contrast, take, 2)[..., 0]
     i = idx[best]
-    lo_level, hi_level = inside[rows, best], outside[rows, best]
+    lo_level = np.take_along_axis(inside, take, 2)[..., 0]
+    hi_level = np.take_along_axis(outside, take, 2)[..., 0]
     half = lo_level + params.edge_level * (hi_level - lo_level)
     # sub-pixel crossing of the level within i-k .. i+k: the first sample at or above it
-    window = np.arange(-k, k)[None, :] + i[:, None]  # (n, 2k)
-    seg = dist[rows[:, None], window]
-    above = seg >= half[:, None]
-    a = np.where(above.any(axis=1), np.argmax(above, axis=1), 0)
-    f0 = seg[rows, np.maximum(a - 1, 0)]
-    f1 = seg[rows, a]
+    window = np.arange(-k, k)[None, None, :] + i[..., None]  # (N, n, 2k)
+    seg = np.take_along_axis(dist, window, 2)
+    above = seg >= half[..., None]
+    a = np.where(above.any(axis=2), np.argmax(above, axis=2), 0)
+    am = np.maximum(a - 1, 0)
+    f0 = np.take_along_axis(seg, am[..., None], 2)[..., 0]
+    f1 = np.take_along_axis(seg, a[..., None], 2)[..., 0]
     with np.errstate(divide="ignore", invalid="ignore"):
         frac = np.where(f1 > f0, (half - f0) / (f1 - f0), 0.5)
-    tb = np.where(a > 0, t[window[rows, np.maximum(a - 1, 0)]] + frac * step, t[i] - 0.5 * step)
-    bx, by = x + np.cos(theta) * tb, y + np.sin(theta) * tb
-    boundary = np.column_stack([bx, by])
+    t_lo = t[np.take_along_axis(window, am[..., None], 2)[..., 0]]
+    tb = np.where(a > 0, t_lo + frac * step, t[i] - 0.5 * step)
+    bx = xs[:, None] + cos[None, :] * tb
+    by = ys[:, None] + sin[None, :] * tb
+    boundary = np.stack([bx, by], axis=2).astype(np.float64)
     # disparity of the fruit (max over its inner disc) and just outside each boundary point
-    din = t <= 0.6 * r
-    inner_d = _sample(disparity, x + cos * t[None, din], y + sin * t[None, din])
-    fruit_d = float(np.nanmax(inner_d)) if np.isfinite(inner_d).any() else float("nan")
-    out_t = tb[:, None] + np.array([2.0, 3.5, 5.0])[None, :]
-    od = _sample(disparity, x + cos * out_t, y + sin * out_t)
-    near = np.max(np.where(np.isfinite(od), od, -np.inf), axis=1)
-    occluded = np.isfinite(fruit_d) & (near > fruit_d + params.occluder_margin_px)
+    tin = t[t <= 0.6 * r]
+    inner_d = _sample(
+        disparity,
+        xs.astype(np.float32)[:, None, None] + cos[None, :, None] * tin[None, None, :],
+        ys.astype(np.float32)[:, None, None] + sin[None, :, None] * tin[None, None, :],
+    ).reshape(N, -1)
+    has_d = np.isfinite(inner_d).any(axis=1)
+    fruit_d = np.full(N, np.nan)
+    if has_d.any():
+        fruit_d[has_d] = np.nanmax(inner_d[has_d], axis=1)
+    out_t = tb[..., None] + np.array([2.0, 3.5, 5.0], np.float32)[None, None, :]
+    od = _sample(
+        disparity,
+        xs.astype(np.float32)[:, None, None] + cos[None, :, None] * out_t,
+        ys.astype(np.float32)[:, None, None] + sin[None, :, None] * out_t,
+    )
+    near = np.max(np.where(np.isfinite(od), od, -np.inf), axis=2)
+    with np.errstate(invalid="ignore"):
+        occluded = np.isfinite(fruit_d)[:, None] & (near > fruit_d[:, None] + params.occluder_margin_px)
     occluded |= (bx < 1) | (by < 1) | (bx > w - 2) | (by > h - 2)
     occluded |= step_de < params.min_edge_step  # no edge on this ray
-    return boundary, occluded, step_de, fruit_d
+    return _Traced(boundary, occluded, step_de, fruit_d, ok), ref
+
+
+def _box_counts(integral: np.ndarray, xs: np.ndarray, ys: np.ndarray, half: np.ndarray) -> np.ndarray:
+    """Sums of the image behind ``integral`` (``cv2.integral``) over the squares ``±half`` px around
+    the rounded points."""
+    h, w = integral.shape[0] - 1, integral.shape[1] - 1
+    xi, yi = np.round(xs).astype(int), np.round(ys).astype(int)
+    x0, x1 = np.clip(xi - half, 0, w), np.clip(xi + half + 1, 0, w)
+    y0, y1 = np.clip(yi - half, 0, h), np.clip(yi + half + 1, 0, h)
+    return integral[y1, x1] - integral[y0, x1] - integral[y1, x0] + integral[y0, x0]
+
+
+def _depth_bump(
+    disparity: np.ndarray, mask: np.ndarray, origin: tuple[int, int], e: tuple, fruit_d: float, rig: StereoRig
+) -> tuple[float, float, float]:
+    """``(measured, expected)`` disparity of a fruit's centre over its rim, px, and the share of
+    its mask inside ``ρ < 0.7`` with a valid disparity.
+
+    A fruit is a sphere: its centre (``ρ < 0.35`` of the ellipse) is nearer than its rim
+    (``0.6 < ρ < 0.9``) by ``ΔZ = R (√(1-ρ_c²) - √(1-ρ_r²))`` (``R`` the fruit's radius), i.e. by
+    ``Δd ≈ d ΔZ / Z`` px of disparity. A leaf or a texture blob on a flat surface has none (the
+    medians of the centre disc and of the symmetric rim ring of a tilted plane agree). Only the
+    fruit's own mask pixels count. NaN, NaN when either part has too few valid disparities.
+    """
+    (cx, cy), (a, b), ang = e
+    h, w = mask.shape
+    ys, xs = np.mgrid[:h, :w]
+    t = math.radians(ang)
+    u = (xs + origin[0] - cx) * math.cos(t) + (ys + origin[1] - cy) * math.sin(t)
+    v = -(xs + origin[0] - cx) * math.sin(t) + (ys + origin[1] - cy) * math.cos(t)
+    rho = np.sqrt((u / (a / 2)) ** 2 + (v / (b / 2)) ** 2)
+    d = disparity[origin[1] : origin[1] + h, origin[0] : origin[0] + w]
+    ok = mask & np.isfinite(d)
+    centre, rim = d[ok & (rho < 0.35)], d[ok & (rho > 0.6) & (rho < 0.9)]
+    inner = mask & (rho < 0.7)
+    valid = float(ok[inner].mean()) if inner.any() else 0.0
+    if centre.size < 5 or rim.size < 10 or not math.isfinite(fruit_d):
+        return float("nan"), float("nan"), valid
+    z = rig.depth_m(fruit_d)
+    radius_m = 0.5 * min(a, b) * z / rig.fx
+    # mean √(1-ρ²) over the centre disc (ρ < 0.35) and the rim ring (0.6 < ρ < 0.9), area-weighted
+    dz = radius_m * (0.9687 - 0.6358)
+    return float(np.median(centre) - np.median(rim)), float(fruit_d * dz / (z + dz)), valid
+
+
+def _select(cands: np.ndarray, disparity: np.ndarray, d_far: float, d_near: float, p: ClassicalParams):
+    """Indices of the candidates worth tracing, in candidate order.
+
+    A candidate close to an earlier one at a similar scale adds nothing (the boundary search
+    spans 0.5 r .. 1.9 r around a centre the ellipse re-estimates). One whose centre square
+    (±0.35 r) has valid disparities whose largest is not at the cluster's depth is not a
+    cluster fruit; one without a single disparity at the cluster's depth in its whole search
+    square (±1.9 r) cannot be placed or sized (every fruit of the development seasons has one
+    within ±1 r; NaN-only centres are still traced).
+    """
+    cell = 16.0
+    grid: dict[tuple[int, int], list[int]] = {}
+    keep: list[int] = []
+    log_step = math.log(p.scale_step) * 1.5
+    xs, ys, rs = cands[:, 0], cands[:, 1], cands[:, 2]
+    for j, (x, y, r) in enumerate(zip(xs.tolist(), ys.tolist(), rs.tolist(), strict=True)):
+        reach = p.revisit_fraction * r * p.scale_step**1.5  # the largest similar scale's radius
+        dup = False
+        for gx in range(int((x - reach) // cell), int((x + reach) // cell) + 1):
+            for gy in range(int((y - reach) // cell), int((y + reach) // cell) + 1):
+                for k in grid.get((gx, gy), ()):
+                    if (
+                        math.hypot(xs[k] - x, ys[k] - y) < p.revisit_fraction * rs[k]
+                        and abs(math.log(rs[k] / r)) < log_step
+                    ):
+                        dup = True
+                        break
+                if dup:
+                    break
+            if dup:
+                break
+        if not dup:
+            grid.setdefault((int(x // cell), int(y // cell)), []).append(j)
+            keep.append(j)
+    keep = np.array(keep, dtype=int)
+    if not len(keep):
+        return keep
+    valid = np.isfinite(disparity)
+    with np.errstate(invalid="ignore"):
+        above = valid & (disparity > d_near * 1.05)
+        band = valid & (disparity >= d_far) & ~above
+    kx, ky, kr = xs[keep], ys[keep], rs[keep]
+    centre = np.maximum(1, (0.35 * kr).astype(int))
+    n_valid = _box_counts(cv2.integral(valid.astype(np.uint8)), kx, ky, centre)
+    n_above = _box_counts(cv2.integral(above.astype(np.uint8)), kx, ky, centre)
+    band_i = cv2.integral(band.astype(np.uint8))
+    n_band = _box_counts(band_i, kx, ky, centre)
+    # the centre's largest disparity lies in the band <=> some in the band, none above it
+    centre_ok = (n_valid == 0) | ((n_band > 0) & (n_above == 0))
+    wide_ok = _box_counts(band_i, kx, ky, np.ceil(1.9 * kr).astype(int)) > 0
+    return keep[centre_ok & wide_ok]
 
 
 def segment_fruitlets(
@@ -270,8 +524,8 @@ def segment_fruitlets(
     """
     p = params or ClassicalParams()
     h, w = disparity.shape
-    lab = _lab(image)
-    grey = lab[..., 0].copy()
+    disparity = np.ascontiguousarray(disparity, dtype=np.float32)
+    grey = _luminance(image)
     features = _shading_invariant(image)
     tmask = tag_mask(tag, (h, w), margin=0.3)
     tag_disp = disparity[tag_mask(tag, (h, w), margin=-0.05) & np.isfinite(disparity)]
@@ -285,34 +539,46 @@ def segment_fruitlets(
     n_scales = int(math.ceil(math.log(r_max / r_min) / math.log(p.scale_step))) + 1
     radii = r_min * p.scale_step ** np.arange(n_scales)
     cands = _candidates(grey, radii, p.min_blob, tmask)
+    d_near, d_far = rig.disparity_px(z_near), rig.disparity_px(z_far)
+    sel = _select(cands, disparity, d_far, d_near, p)
+
+    # trace all selected candidates, one batch per scale
+    # (a coarse pass on every third ray first: most blobs of leaf or backdrop texture have an
+    # edge on too few rays to be a fruit, and are dropped before the full trace)
+    traced: dict[int, tuple[_Traced, int]] = {}
+    coarse_rays = np.arange(0, p.n_rays, 3)
+    for r in np.unique(cands[sel, 2]) if len(sel) else []:
+        js = sel[cands[sel, 2] == r]
+        xs, ys = cands[js, 0], cands[js, 1]
+        tr, ref = _trace(features, disparity, xs, ys, float(r), p, (h, w), rays=coarse_rays, step=1.0)
+        go = tr.ok & ((~tr.occluded).mean(axis=1) >= p.coarse_unoccluded)
+        if not go.any():
+            continue
+        js, xs, ys = js[go], xs[go], ys[go]
+        if _ray_step(float(r)) == 1.0:  # the coarse rays were traced as the full pass would: reuse them
+            rest = np.setdiff1d(np.arange(p.n_rays), coarse_rays)
+            more, _ = _trace(features, disparity, xs, ys, float(r), p, (h, w), rays=rest, ref=ref[go])
+            tr = _merge_rays(tr, go, coarse_rays, more, rest, p.n_rays)
+        else:
+            tr, _ = _trace(features, disparity, xs, ys, float(r), p, (h, w), ref=ref[go])
+        for row, j in enumerate(js.tolist()):
+            traced[j] = (tr, row)
 
     taken = np.zeros((h, w), dtype=bool)
     fruits: list[tuple[float, ClassicalFruit]] = []
-    d_near, d_far = rig.disparity_px(z_near), rig.disparity_px(z_far)
-    # a candidate close to one already traced at a similar scale adds nothing: the boundary
-    # search spans 0.5 r .. 1.9 r around a centre that is re-estimated by the ellipse
-    traced_xyr = np.zeros((0, 3))
-    for x, y, r, _resp in cands:
-        xi, yi = int(round(x)), int(round(y))
-        if taken[yi, xi]:
+    scored = []
+    for j in sel.tolist():
+        x, y, r, _ = cands[j]
+        if j not in traced:
             continue
-        if len(traced_xyr):
-            near = (
-                np.hypot(traced_xyr[:, 0] - x, traced_xyr[:, 1] - y) < p.revisit_fraction * traced_xyr[:, 2]
-            )
-            similar = np.abs(np.log(traced_xyr[:, 2] / r)) < math.log(p.scale_step) * 1.5
-            if np.any(near & similar):
-                continue
-        traced_xyr = np.vstack([traced_xyr, [x, y, r]])
-        half = max(1, int(0.35 * r))
-        centre_d = disparity[max(0, yi - half) : yi + half + 1, max(0, xi - half) : xi + half + 1]
-        centre_d = centre_d[np.isfinite(centre_d)]
-        if centre_d.size and not (d_far <= centre_d.max() <= d_near * 1.05):
-            continue  # not at the cluster's depth (NaN-only centres are traced: no depth to judge)
-        traced = _trace(features, disparity, x, y, r, p, (h, w))
-        if traced is None:
-            continue
-        boundary, occluded, strength, fruit_d = traced
+        tr, row = traced[j]
+        boundary, occluded, strength, fruit_d = (
+            tr.boundary[row],
+            tr.occluded[row],
+            tr.step[row],
+            tr.fruit_d[row],
+        )
+        fruit_d = float(fruit_d)
         if np.isfinite(fruit_d) and not (d_far <= fruit_d <= d_near * 1.05):
             continue  # not at the cluster's depth (background, or in front of the camera's band)
         free = ~occluded
@@ -322,9 +588,12 @@ def segment_fruitlets(
         if e is None:
             continue
         res = _ellipse_radial_residual(e, boundary)
-        inside = free & (res < -max(1.5, 0.08 * r))
-        if inside.any() and (free & ~inside).sum() >= max(6, p.min_unoccluded * p.n_rays):
-            free = free & ~inside
+        # off the ellipse by more than edge noise and a fruitlet's out-of-roundness: an occluder
+        # of the fruit's own depth (inside), or something of its colour beyond it (a touching
+        # fruit, a stem: outside)
+        stray = free & (np.abs(res) > max(p.stray_px, p.stray_fraction * r))
+        if stray.any() and (free & ~stray).sum() >= max(6, p.min_unoccluded * p.n_rays):
+            free = free & ~stray
             e = _fit_ellipse(boundary[free]) or e
             res = _ellipse_radial_residual(e, boundary)
         (ecx, ecy), (ea, eb), _ = e
@@ -345,25 +614,80 @@ def segment_fruitlets(
         )
         if score < p.min_score:
             continue
-        mask_img = np.zeros((h, w), dtype=np.uint8)
-        cv2.fillPoly(mask_img, [np.round(boundary * 16).astype(np.int32)], 1, lineType=cv2.LINE_8, shift=4)
-        mask = mask_img.astype(bool) & ~taken & ~tmask
+        scored.append((score, j, boundary, free, e, minor, fruit_d))
+
+    # masks, strongest blob first (ordering by score instead takes the tighter outline inside a
+    # fruit's darkened limb more often: sizes 0.1 mm smaller on average, same recall)
+    for score, j, boundary, free, e, minor, fruit_d in scored:
+        x, y = cands[j, 0], cands[j, 1]
+        if taken[int(round(y)), int(round(x))]:
+            continue
+        (ecx, ecy), _, _ = e
+        # the mask, drawn in a box around the fruit only
+        bx0, by0 = np.floor(boundary.min(axis=0)).astype(int) - 1
+        bx1, by1 = np.ceil(boundary.max(axis=0)).astype(int) + 2
+        bx0, by0, bx1, by1 = max(bx0, 0), max(by0, 0), min(bx1, w), min(by1, h)
+        if bx1 <= bx0 or by1 <= by0:
+            continue
+        local = np.zeros((by1 - by0, bx1 - bx0), dtype=np.uint8)
+        poly = np.round((boundary - [bx0, by0]) * 16).astype(np.int32)
+        cv2.fillPoly(local, [poly], 1, lineType=cv2.LINE_8, shift=4)
+        box = (slice(by0, by1), slice(bx0, bx1))
+        mask = local.astype(bool) & ~taken[box] & ~tmask[box]
         if np.isfinite(fruit_d):  # nothing nearer than the fruit's nearest point is the fruit
             with np.errstate(invalid="ignore"):
-                mask &= ~(disparity > fruit_d + p.occluder_margin_px)
+                mask &= ~(disparity[box] > fruit_d + p.occluder_margin_px)
         if mask.sum() < 0.3 * math.pi * (0.5 * minor) ** 2:
             continue
-        taken |= mask
-        crop = FruitletDetection.from_full_mask(mask, score=score, in_cluster=False)
-        det = FruitletDetection(crop.mask, crop.origin, crop.score, False, fit_points=boundary[free].copy())
+        ys_, xs_ = np.nonzero(mask)
+        y0, x0 = ys_.min(), xs_.min()
+        crop = np.ascontiguousarray(mask[y0 : ys_.max() + 1, x0 : xs_.max() + 1])
+        origin = (int(x0 + bx0), int(y0 + by0))
+        bump, bump_exp, valid = _depth_bump(disparity, crop, origin, e, fruit_d, rig)
+        if np.isfinite(fruit_d) and valid < p.min_valid_disparity:
+            continue  # mostly unmatched: a shadow between fruit or a texture-less backdrop, not a lit fruit
+        if np.isfinite(bump) and not (
+            p.min_bump_ratio * bump_exp - p.bump_noise_px
+            <= bump
+            <= p.max_bump_ratio * bump_exp + 8 * p.bump_noise_px
+        ):
+            continue  # flat (leaf, texture) or something in front of its centre: not a fruit
+        taken[box] |= mask
+        det = FruitletDetection(crop, origin, score, False, fit_points=boundary[free].copy())
         fruits.append(
-            (
-                score,
-                ClassicalFruit(det, np.array([ecx, ecy]), boundary, ~free, e, fruit_d),
-            )
+            (score, ClassicalFruit(det, np.array([ecx, ecy]), boundary, ~free, e, fruit_d, bump, bump_exp))
         )
     fruits.sort(key=lambda s: -s[0])
-    return _classify_clusters([f for _, f in fruits], disparity, rig, tag, p)
+    return _classify_clusters(_drop_nested([f for _, f in fruits], rig), disparity, rig, tag, p)
+
+
+def _sphere(f: ClassicalFruit, rig: StereoRig) -> tuple[np.ndarray, float] | None:
+    """3-D centre and radius (m) of the sphere behind a fruit's outline (None: no disparity).
+
+    Its nearest point (the fruit's largest disparity) is one radius in front of the centre."""
+    if not math.isfinite(f.disparity_px):
+        return None
+    z = rig.depth_m(f.disparity_px)
+    radius = 0.5 * min(f.ellipse[1]) * z / rig.fx
+    u, v = f.centre_px
+    zc = z + radius
+    return np.array([(u - rig.cx) * zc / rig.fx, (v - rig.cy) * zc / rig.fy, zc]), radius
+
+
+def _drop_nested(fruits: list[ClassicalFruit], rig: StereoRig) -> list[ClassicalFruit]:
+    """Fruits (best first) less those whose sphere's centre lies inside a better one's sphere, or
+    holds its centre: two fruitlets cannot interpenetrate that far (touching ones are
+    ``R_a + R_b`` apart; the margin of ``min(R_a, R_b)`` covers the depth noise). What is
+    dropped is a patch of a fruit (a blush, a highlight) or a blob spanning two fruit."""
+    kept: list[tuple[ClassicalFruit, tuple | None]] = []
+    for f in fruits:
+        sph = _sphere(f, rig)
+        if sph is not None and any(
+            s is not None and np.linalg.norm(s[0] - sph[0]) < max(s[1], sph[1]) for _, s in kept
+        ):
+            continue
+        kept.append((f, sph))
+    return [f for f, _ in kept]
 
 
 def _classify_clusters(
@@ -388,11 +712,24 @@ def _classify_clusters(
         groups = fcluster(linkage(pts, method="single"), t=p.cluster_link_m, criterion="distance")
     else:
         groups = np.ones(1, dtype=int)
-    nearest = int(np.argmin(np.linalg.norm(pts - tag_pt, axis=1)))
+    # a detection without a disparity of its own was put at the tag's depth: it cannot say which
+    # group is the tag's (nor be in it)
+    placed = np.array([math.isfinite(f.disparity_px) for f in fruits])
+    dist = np.linalg.norm(pts - tag_pt, axis=1)
+    if placed.any():
+        dist = np.where(placed, dist, np.inf)
+    nearest = int(np.argmin(dist))
+    member = (groups == groups[nearest]) & (placed | ~placed.any())
+    diam = np.array([min(f.ellipse[1]) for f in fruits]) * pts[:, 2] / rig.fx
+    drop = np.zeros(len(fruits), dtype=bool)
+    if member.sum() >= 3:
+        drop = member & (diam > p.max_cluster_size_ratio * np.median(diam[member]))
     out = []
-    for f, g in zip(fruits, groups, strict=True):
+    for f, g, dropped in zip(fruits, groups, drop, strict=True):
+        if dropped:
+            continue
         det = f.detection
-        in_cluster = bool(g == groups[nearest])
+        in_cluster = bool(g == groups[nearest]) and (math.isfinite(f.disparity_px) or not placed.any())
         out.append(
             ClassicalFruit(
                 FruitletDetection(det.mask, det.origin, det.score, in_cluster, det.fit_points),
@@ -401,6 +738,8 @@ def _classify_clusters(
                 f.occluded,
                 f.ellipse,
                 f.disparity_px,
+                f.bump_px,
+                f.bump_expected_px,
             )
         )
     return out

@@ -11,6 +11,15 @@ The ellipse is ``cv2.fitEllipse`` on the detection's ``fit_points`` (its unocclu
 when it has them, else on its mask's outer contour. A binary mask's contour runs through the
 centres of its boundary pixels, half a pixel inside the true outline, so contour-fitted axes get
 1 px added.
+
+An outline whose ellipse is much flatter than a fruitlet can look is not sized: a fruitlet's
+length is at most about 1.25× its diameter, so from any view its silhouette's minor/major axis
+ratio is at least :data:`MIN_AXIS_RATIO` (0.8). A flatter ellipse means the visible outline was
+cut — by an occluder at the fruit's own depth that the disparity cannot flag, or by a wrong
+boundary — and its minor axis is then not the fruit's diameter (on the simulator such outlines
+had size errors of −0.7 ± 1.2 mm against −0.2 ± 0.4 mm for the others). The detection keeps its
+row with ``diameter_mm`` NULL and the reason in ``outcome`` (:data:`FLAT_OUTLINE`), so it is
+still counted and tracked, but gives no size for the growth model.
 """
 
 from __future__ import annotations
@@ -29,7 +38,10 @@ from smallcrop_pipelines.fruitlets.detections import FruitletDetection
 WINDOW_FRACTION = 0.5
 #: Fewest outline points an ellipse is fitted to.
 MIN_FIT_POINTS = 6
+#: Smallest minor/major axis ratio of a sized fruit's ellipse (module docstring).
+MIN_AXIS_RATIO = 0.8
 NO_DISPARITY = "no valid disparity at the fruit centre"
+FLAT_OUTLINE = "outline too flat for a fruitlet (partly hidden or cut)"
 NO_OUTLINE = "too few outline points for an ellipse"
 
 
@@ -81,7 +93,12 @@ def centre_disparity(
 
 
 def size_detection(
-    det: FruitletDetection, disparity: np.ndarray, rig: StereoRig, *, window_fraction: float = WINDOW_FRACTION
+    det: FruitletDetection,
+    disparity: np.ndarray,
+    rig: StereoRig,
+    *,
+    window_fraction: float = WINDOW_FRACTION,
+    min_axis_ratio: float = MIN_AXIS_RATIO,
 ) -> FruitSize:
     """Fit the ellipse and compute the diameter of one detection (see the module docstring)."""
     pts, correction = outline_points(det)
@@ -107,6 +124,27 @@ def size_detection(
             NO_DISPARITY,
         )
     diameter = minor * rig.depth_m(d) / rig.fx * 1000.0
+    outcome = None
+    if minor < min_axis_ratio * major:
+        diameter = float("nan")
+        outcome = f"{FLAT_OUTLINE}: minor/major {minor / major:.2f} < {min_axis_ratio:.2f}"
     return FruitSize(
-        float(u), float(v), float(major), float(minor), float(angle), d, float(diameter), len(pts), None
+        float(u), float(v), float(major), float(minor), float(angle), d, float(diameter), len(pts), outcome
     )
+
+
+def size_record(det: FruitletDetection, size: FruitSize) -> dict[str, object]:
+    """The ``fruitlet_sizes`` columns of one sized detection (class, score, ellipse, disparity,
+    diameter — NULL when not sized — and why not)."""
+    return {
+        "in_cluster": det.in_cluster,
+        "score": det.score,
+        "u_px": size.u_px,
+        "v_px": size.v_px,
+        "major_px": size.major_px,
+        "minor_px": size.minor_px,
+        "disparity_px": size.disparity_px,
+        "diameter_mm": size.diameter_mm if math.isfinite(size.diameter_mm) else None,
+        "outcome": size.outcome,
+        "n_fit_points": size.n_fit_points,
+    }

@@ -157,39 +157,86 @@ def tag_mask(tag: TagDetection, shape: tuple[int, int], *, margin: float = 0.25)
     return mask.astype(bool)
 
 
+#: Least-median-of-squares first fit of the tag plane: hypotheses tried (planes through three
+#: sampled points) and at most this many points scored for each (a fixed-seed sample: the pose
+#: is deterministic).
+POSE_HYPOTHESES = 64
+POSE_SCORE_POINTS = 400
+#: The plane is fitted to at most this many of the quad's valid pixels (an even spread of them):
+#: a large tag has tens of thousands, and more do not make the plane any better.
+POSE_MAX_POINTS = 4000
+
+
+def _plane_of(pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares plane (centroid, unit normal) of (N, 3) points."""
+    centre = pts.mean(axis=0)
+    q = pts - centre
+    _, vecs = np.linalg.eigh(q.T @ q)
+    return centre, vecs[:, 0]
+
+
+def _lmeds_plane(pts: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """Plane (point, unit normal) with the least median absolute distance over a sample of the
+    points, among planes through three sampled points, and that median."""
+    rng = np.random.default_rng(0)
+    n = len(pts)
+    score = pts if n <= POSE_SCORE_POINTS else pts[rng.choice(n, POSE_SCORE_POINTS, replace=False)]
+    idx = rng.integers(0, n, size=(POSE_HYPOTHESES, 3))
+    p0, p1, p2 = pts[idx[:, 0]], pts[idx[:, 1]], pts[idx[:, 2]]
+    normals = np.cross(p1 - p0, p2 - p0)
+    norm = np.linalg.norm(normals, axis=1)
+    ok = norm > 1e-12
+    if not ok.any():
+        centre, normal = _plane_of(pts)
+        return centre, normal, float(np.median(np.abs((score - centre) @ normal)))
+    normals, p0 = normals[ok] / norm[ok, None], p0[ok]
+    dist = np.abs(score @ normals.T - np.sum(p0 * normals, axis=1))  # (points, hypotheses)
+    med = np.median(dist, axis=0)
+    best = int(np.argmin(med))
+    return p0[best], normals[best], float(med[best])
+
+
 def tag_pose_from_stereo(tag: TagDetection, disparity: np.ndarray, rig: StereoRig) -> np.ndarray | None:
     """``T_camera_tag`` (4×4) of a detected tag from the stereo disparity, without knowing its size.
 
-    The valid disparities inside the tag's quad are back-projected and a plane is fitted to them
-    (least squares, then again without points more than 3 robust sigmas off it); the four corner
-    rays are intersected with that plane. Origin: the corners' mean; x: from the left to the right
-    edge in the detector's corner order; z: the plane normal pointing away from the camera; y = z × x.
-    The frame is the same every day for the same physical tag (corner order follows the code), so
-    positions expressed in it can be compared across hand-held captures.
+    The valid disparities inside the tag's quad are back-projected (only the quad's pixels) and a
+    plane is fitted to them (at most :data:`POSE_MAX_POINTS`, evenly spread) robustly: first the least-median-of-squares plane through three of
+    the points (so a leaf or a fruit edge inside the quad cannot tilt it), then least squares
+    over the points within 3 robust sigmas of it, twice; the four corner rays are intersected with
+    that plane. Origin: the corners' mean; x: from the left to the right edge in the detector's
+    corner order; z: the plane normal pointing away from the camera; y = z × x. The frame is the
+    same every day for the same physical tag (corner order follows the code), so positions
+    expressed in it can be compared across hand-held captures.
 
     Returns:
         The pose, or ``None`` when fewer than 30 valid disparities lie on the tag.
     """
-    from smallcrop_pipelines.stereo.reproject import points_from_disparity
-
     h, w = disparity.shape
-    quad = tag_mask(tag, (h, w), margin=-0.05)
-    ys, xs = np.nonzero(quad & np.isfinite(disparity))
+    c = np.asarray(tag.corners_px, dtype=np.float64)
+    x0, y0 = int(max(0, np.floor(c[:, 0].min()) - 1)), int(max(0, np.floor(c[:, 1].min()) - 1))
+    x1, y1 = int(min(w, np.ceil(c[:, 0].max()) + 2)), int(min(h, np.ceil(c[:, 1].max()) + 2))
+    if x1 <= x0 or y1 <= y0:
+        return None
+    local = TagDetection(tag.tag_id, c - [x0, y0], np.asarray(tag.center_px) - [x0, y0], 0, 0.0)
+    quad = tag_mask(local, (y1 - y0, x1 - x0), margin=-0.05)
+    d = disparity[y0:y1, x0:x1].astype(np.float64) + rig.doffs_px
+    ys, xs = np.nonzero(quad & np.isfinite(d) & (d > 0))
     if xs.size < 30:
         return None
-    sub = np.full((h, w), np.nan, dtype=np.float32)
-    sub[ys, xs] = disparity[ys, xs]
-    pts = points_from_disparity(sub, rig)[ys, xs].astype(np.float64)
-    keep = np.ones(len(pts), dtype=bool)
+    if xs.size > POSE_MAX_POINTS:
+        pick = np.linspace(0, xs.size - 1, POSE_MAX_POINTS).astype(np.int64)
+        ys, xs = ys[pick], xs[pick]
+    z = rig.fx * rig.baseline_m / d[ys, xs]
+    pts = np.column_stack([(xs + x0 - rig.cx) * z / rig.fx, (ys + y0 - rig.cy) * z / rig.fy, z])
+    centre, normal, med = _lmeds_plane(pts)
+    sigma = 1.4826 * med + 1e-9
     for _ in range(2):
-        centre = pts[keep].mean(axis=0)
-        _, _, vt = np.linalg.svd(pts[keep] - centre, full_matrices=False)
-        normal = vt[2]
-        dist = (pts - centre) @ normal
-        sigma = 1.4826 * np.median(np.abs(dist[keep] - np.median(dist[keep]))) + 1e-9
-        keep = np.abs(dist) <= 3.0 * sigma + 1e-4
+        keep = np.abs((pts - centre) @ normal) <= 3.0 * sigma + 1e-4
         if keep.sum() < 30:
             return None
+        centre, normal = _plane_of(pts[keep])
+        dist = (pts[keep] - centre) @ normal
+        sigma = 1.4826 * np.median(np.abs(dist - np.median(dist))) + 1e-9
     if normal @ centre < 0:
         normal = -normal
     rays = np.column_stack(

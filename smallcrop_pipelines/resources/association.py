@@ -19,6 +19,7 @@ import dagster as dg
 from pydantic import Field
 
 from smallcrop_pipelines.association import DEFAULT_MATCH_THRESHOLD as DEFAULT_GNN_THRESHOLD
+from smallcrop_pipelines.association import DEFAULT_PAIR_RULE
 from smallcrop_pipelines.association import DEFAULT_WEIGHTS as DEFAULT_GNN_WEIGHTS
 from smallcrop_pipelines.fruitlets.association import DEFAULT_GATE_M, CaptureObservation, hungarian_match
 
@@ -79,10 +80,10 @@ class AttentionalAssociator(FruitletAssociator):
         description="Mutual best pairs whose assignment probability is above this are matched.",
     )
     pair_rule: Literal["either", "both", "all"] = Field(
-        default="either",
+        default=DEFAULT_PAIR_RULE,
         description=(
-            "Which mutual-best pairs are kept: 'either' (one detection in the cluster), 'both' (the "
-            "thesis's rule), 'all' (any class; the network is trained on cluster fruitlets only)."
+            "Which mutual-best pairs are kept: 'all' (any class, the default: detectors' cluster classes "
+            "are often wrong), 'either' (one detection in the cluster), 'both' (the thesis's rule)."
         ),
     )
     gate_m: float = Field(

@@ -8,8 +8,8 @@ float32 ``(H, W)``, NaN where invalid (CONTRACTS.md §1), and describes itself f
 * :class:`TorchScriptDisparity`: a user-supplied TorchScript network such as an exported
   RAFT-Stereo (the thesis' matcher). Nothing is downloaded; the file is loaded once per run.
 
-Both accept ``working_distance_m=`` per call, overriding the configured one (the stereo assets
-pass the working distance of the capture's layout section).
+Both accept ``working_distance_m=`` and ``depth_tolerance=`` per call, overriding the configured
+ones (the stereo assets pass those of the capture's layout section).
 """
 
 from __future__ import annotations
@@ -63,6 +63,7 @@ class DisparityBackend(dg.ConfigurableResource, ABC):
         rig: StereoRig,
         *,
         working_distance_m: float | None = None,
+        depth_tolerance: float | None = None,
     ) -> np.ndarray:
         """Disparity of the left image of a rectified pair.
 
@@ -70,6 +71,7 @@ class DisparityBackend(dg.ConfigurableResource, ABC):
             left, right: rectified (H, W, 3) RGB or (H, W) grey uint8 images of the rig's size.
             rig: the rectified rig.
             working_distance_m: distance to the target in metres; overrides the configured one.
+            depth_tolerance: relative half-width of the depth band; overrides the configured one.
 
         Returns:
             (H, W) float32 disparity ``x_left - x_right`` in px, NaN where invalid.
@@ -121,10 +123,12 @@ class SgbmDisparity(DisparityBackend):
         rig: StereoRig,
         *,
         working_distance_m: float | None = None,
+        depth_tolerance: float | None = None,
     ) -> np.ndarray:
         _check_pair(left, right, rig)
         distance = self.working_distance_m if working_distance_m is None else working_distance_m
-        min_d, num_d = working_range_px(rig, distance, self.depth_tolerance)
+        tolerance = self.depth_tolerance if depth_tolerance is None else depth_tolerance
+        min_d, num_d = working_range_px(rig, distance, tolerance)
         return sgbm_disparity(
             left,
             right,
@@ -208,6 +212,7 @@ class TorchScriptDisparity(DisparityBackend):
         rig: StereoRig,
         *,
         working_distance_m: float | None = None,
+        depth_tolerance: float | None = None,
     ) -> np.ndarray:
         import torch
 
@@ -234,7 +239,8 @@ class TorchScriptDisparity(DisparityBackend):
             disp[~np.isfinite(disp) | (disp <= 0)] = np.nan
             distance = self.working_distance_m if working_distance_m is None else working_distance_m
             if distance is not None:
-                near, far = depth_range_m(distance, self.depth_tolerance)
+                tolerance = self.depth_tolerance if depth_tolerance is None else depth_tolerance
+                near, far = depth_range_m(distance, tolerance)
                 disp[(disp > rig.disparity_px(near)) | (disp < rig.disparity_px(far))] = np.nan
         return disp
 

@@ -117,6 +117,10 @@ class TableStoreResource(dg.ConfigurableResource):
         """Replace one partition's rows in one transaction; returns the rows inserted."""
         return self.store.replace_partition(table, rows, key)
 
+    def replace_partitions(self, parts: list[tuple[str, pd.DataFrame, dict[str, object]]]) -> list[int]:
+        """Replace several ``(table, rows, key)`` partitions (DuckDB: in one transaction)."""
+        return self.store.replace_partitions(parts)
+
     def delete_partition(self, table: str, key: dict[str, object]) -> int:
         """Delete one partition's rows; returns the rows deleted."""
         return self.store.delete_partition(table, key)

@@ -27,6 +27,12 @@ names ``c000``… are shuffled per day and carry no cluster identity; no ``pose.
 camera is hand-held) and the truth ``TRUTH/fruitlets.csv`` (CONTRACTS.md §5) plus
 ``TRUTH/fruitlet_growth.csv`` (per fruit: day-1 diameter, rate, abscission day).
 
+Wind (per-plant and per-fruit daily motion), falls (share of slow growers, abscission
+probability) and occlusion (extra leaves) are a :class:`SeasonLevels` passed to
+:func:`simulate_fruitlet_season` / :func:`iter_fruitlet_season`; its defaults are the module
+constants :data:`FRUIT_MOVE_STD_M`, :data:`PLANT_MOVE_STD_M`, :data:`P_ABSCISE`,
+:data:`SLOW_FRACTION` and :data:`OCCLUDING_LEAVES` (the numbers above).
+
 Season length: growth is linear and has no size limit (a 40-day season ends at up to ~28 mm).
 The base scene reserves, for every fruit, the largest diameter a fast grower reaches on the
 last day (:data:`RESERVE_SPREAD`), so long seasons spread a cluster's fruit further apart, and a
@@ -129,6 +135,53 @@ _UP = np.array([0.0, 0.0, 1.0])
 
 
 @dataclass(frozen=True)
+class SeasonLevels:
+    """Wind, falls and occlusion of a simulated season (defaults: the simulator's, the module
+    constants of the same names).
+
+    Attributes:
+        fruit_move_std_m: per-fruit daily displacement std per axis, on top of the plant's.
+        plant_move_std_m: whole-plant daily displacement std per axis (moves the tag too).
+        p_abscise: probability that a slow grower abscises (on a random later day).
+        slow_fraction: range of the share of slow growers per cluster.
+        occluding_leaves: inclusive range of extra leaves near the spur that may hide fruit.
+    """
+
+    fruit_move_std_m: float = FRUIT_MOVE_STD_M
+    plant_move_std_m: float = PLANT_MOVE_STD_M
+    p_abscise: float = P_ABSCISE
+    slow_fraction: tuple[float, float] = SLOW_FRACTION
+    occluding_leaves: tuple[int, int] = OCCLUDING_LEAVES
+
+    def __post_init__(self) -> None:
+        lo, hi = self.slow_fraction
+        leaves_lo, leaves_hi = self.occluding_leaves
+        if self.fruit_move_std_m < 0 or self.plant_move_std_m < 0:
+            raise ValueError("fruit_move_std_m and plant_move_std_m must be >= 0")
+        if not 0.0 <= self.p_abscise <= 1.0:
+            raise ValueError(f"p_abscise must be in [0, 1] (got {self.p_abscise})")
+        if not 0.0 <= lo <= hi <= 1.0:
+            raise ValueError(f"slow_fraction must be 0 <= low <= high <= 1 (got {self.slow_fraction})")
+        if not 0 <= leaves_lo <= leaves_hi or int(leaves_lo) != leaves_lo or int(leaves_hi) != leaves_hi:
+            raise ValueError(
+                f"occluding_leaves must be integers 0 <= low <= high (got {self.occluding_leaves})"
+            )
+
+    def to_dict(self) -> dict[str, object]:
+        return {
+            "fruit_move_std_m": self.fruit_move_std_m,
+            "plant_move_std_m": self.plant_move_std_m,
+            "p_abscise": self.p_abscise,
+            "slow_fraction": list(self.slow_fraction),
+            "occluding_leaves": list(self.occluding_leaves),
+        }
+
+
+#: The simulator's default levels.
+DEFAULT_LEVELS = SeasonLevels()
+
+
+@dataclass(frozen=True)
 class FruitGrowth:
     """Truth of one simulated fruit over the season."""
 
@@ -154,20 +207,26 @@ def _as_days(days: Sequence[str | dt.date]) -> list[dt.date]:
     return out
 
 
-def _growth(scene: Scene, rng: np.random.Generator, days: list[dt.date], first_id: int) -> list[FruitGrowth]:
+def _growth(
+    scene: Scene,
+    rng: np.random.Generator,
+    days: list[dt.date],
+    first_id: int,
+    levels: SeasonLevels = DEFAULT_LEVELS,
+) -> list[FruitGrowth]:
     """Growth models of the scene's fruitlets (cluster 0 = target, 1 = neighbour)."""
     out: list[FruitGrowth] = []
     fid = first_id
     for cluster in (0, 1):
         fruit = [o for o in scene.fruitlets if o.cluster == cluster]
-        n_slow = int(round(rng.uniform(*SLOW_FRACTION) * len(fruit)))
+        n_slow = int(round(rng.uniform(*levels.slow_fraction) * len(fruit)))
         slow = set(rng.choice(len(fruit), size=n_slow, replace=False).tolist()) if n_slow else set()
         for k, obj in enumerate(fruit):
             is_slow = k in slow
             rate = rng.uniform(*(SLOW_RATE_MM_PER_DAY if is_slow else NORMAL_RATE_MM_PER_DAY))
             d1 = rng.uniform(*DAY1_DIAMETER_MM)
             absc = None
-            if is_slow and len(days) > 1 and rng.random() < P_ABSCISE:
+            if is_slow and len(days) > 1 and rng.random() < levels.p_abscise:
                 absc = days[int(rng.integers(1, len(days)))]
             out.append(FruitGrowth(fid, obj.id, cluster == 0, float(d1), float(rate), is_slow, absc))
             fid += 1
@@ -268,10 +327,11 @@ def _day_scene(
     day: dt.date,
     day1: dt.date,
     rng: np.random.Generator,
+    levels: SeasonLevels = DEFAULT_LEVELS,
 ) -> tuple[Scene, dict[int, FruitGrowth]]:
     """The cluster's scene on ``day``: grown, moved, abscised fruit (and their pedicels) removed."""
     by_obj = {g.object_id: g for g in growth}
-    plant_move = rng.normal(0.0, PLANT_MOVE_STD_M, 3)
+    plant_move = rng.normal(0.0, levels.plant_move_std_m, 3)
     objects: list[SceneObject] = []
     present: dict[int, FruitGrowth] = {}
     drop_stem_of: set[int] = set()
@@ -284,7 +344,7 @@ def _day_scene(
             v = obj.mesh.vertices_m
             attach = obj.centre_m + 0.9 * (v[0] - obj.centre_m)  # vertex 0: the stalk-end pole
             s = g.diameter_mm(day, day1) / obj.diameter_mm
-            move = plant_move + rng.normal(0.0, FRUIT_MOVE_STD_M, 3)
+            move = plant_move + rng.normal(0.0, levels.fruit_move_std_m, 3)
             centre = attach + s * (obj.centre_m - attach) + move
             mesh = Mesh(attach + s * (v - attach) + move, obj.mesh.triangles, obj.mesh.colors)
             objects.append(
@@ -419,7 +479,7 @@ def _rows(
 
 
 def _plants(
-    n_clusters: int, days: Sequence[str | dt.date], seed: int, camera
+    n_clusters: int, days: Sequence[str | dt.date], seed: int, camera, levels: SeasonLevels = DEFAULT_LEVELS
 ) -> tuple[list[dt.date], list[tuple[Scene, list[FruitGrowth], np.ndarray]], np.ndarray]:
     """The season's days, per cluster (base scene, growth models, base view direction), tag ids."""
     if not 1 <= n_clusters <= N_IDS:
@@ -450,11 +510,11 @@ def _plants(
             tag_id=int(tag_ids[c]),
             p_distractor=1.0,
         )
-        n_extra = int(vary.integers(OCCLUDING_LEAVES[0], OCCLUDING_LEAVES[1] + 1))
+        n_extra = int(vary.integers(levels.occluding_leaves[0], levels.occluding_leaves[1] + 1))
         extra = _extra_leaves(base, np.random.default_rng([seed, c, 6]), n_extra)
         base = Scene(base.camera, base.camera_start, base.objects + extra, base.tags, base.T_world_base)
         base = _recolour(base, np.random.default_rng([seed, c, 7]))
-        growth = _growth(base, np.random.default_rng([seed, c, 1]), day_list, next_id)
+        growth = _growth(base, np.random.default_rng([seed, c, 1]), day_list, next_id, levels)
         next_id += len(growth)
         plants.append((base, growth, base.camera_start[:3, 2].copy()))
 
@@ -473,7 +533,7 @@ class SeasonCapture:
     rows: list[list[object]]  # its rows of ``fruitlets.csv``
 
 
-def _captures(plants, day_list: list[dt.date], seed: int):
+def _captures(plants, day_list: list[dt.date], seed: int, levels: SeasonLevels = DEFAULT_LEVELS):
     day1 = day_list[0]
     n_clusters = len(plants)
     for di, day in enumerate(day_list):
@@ -482,7 +542,7 @@ def _captures(plants, day_list: list[dt.date], seed: int):
         for k, c in enumerate(order.tolist()):
             base, growth, base_view = plants[c]
             rng = np.random.default_rng([seed, c, 2, di])
-            scene, present = _day_scene(base, growth, day, day1, rng)
+            scene, present = _day_scene(base, growth, day, day1, rng, levels)
             T = _hand_held_pose(scene, base_view, rng)
             render_seed = int(np.random.SeedSequence([seed, c, 3, di]).generate_state(1)[0])
             ambient = float(np.random.default_rng([seed, c, 9, di]).uniform(*AMBIENT))
@@ -499,12 +559,13 @@ def iter_fruitlet_season(
     seed: int,
     width: int = 1440,
     height: int = 1080,
+    levels: SeasonLevels = DEFAULT_LEVELS,
 ) -> Iterator[SeasonCapture]:
     """The captures :func:`simulate_fruitlet_season` writes (same arguments and seed -> same
     captures), with their scenes and rendered views (masks, labels) for tests and evaluation."""
     camera = default_camera(width, height)
-    day_list, plants, _ = _plants(n_clusters, days, seed, camera)
-    yield from _captures(plants, day_list, seed)
+    day_list, plants, _ = _plants(n_clusters, days, seed, camera, levels)
+    yield from _captures(plants, day_list, seed, levels)
 
 
 def simulate_fruitlet_season(
@@ -516,6 +577,7 @@ def simulate_fruitlet_season(
     seed: int,
     width: int = 1440,
     height: int = 1080,
+    levels: SeasonLevels = DEFAULT_LEVELS,
 ) -> list[Path]:
     """Write a simulated fruitlet season (see the module docstring) and its truth.
 
@@ -526,6 +588,7 @@ def simulate_fruitlet_season(
         days: capture days (dates or ``YYYY-MM-DD``; sorted, duplicates dropped); the first is day 1.
         seed: same seed -> byte-identical files.
         width, height: image size in px (``fx`` scales with ``width``).
+        levels: wind, falls and occlusion (:class:`SeasonLevels`; default: the simulator's).
 
     Returns:
         The capture folders, day by day, in capture-name order.
@@ -535,13 +598,13 @@ def simulate_fruitlet_season(
     if r == t or t.is_relative_to(r) or r.is_relative_to(t):
         raise ValueError(f"truth_dir {truth_dir} must lie outside the capture root {root} (and vice versa)")
     camera = default_camera(width, height)
-    day_list, plants, tag_ids = _plants(n_clusters, days, seed, camera)
+    day_list, plants, tag_ids = _plants(n_clusters, days, seed, camera, levels)
     root.mkdir(parents=True, exist_ok=True)
     truth_dir.mkdir(parents=True, exist_ok=True)
     save_rig(camera.rig, root / "rig.yaml")
     folders: list[Path] = []
     rows: list[list[object]] = []
-    for cap in _captures(plants, day_list, seed):
+    for cap in _captures(plants, day_list, seed, levels):
         folder = root / "fruitlets" / cap.day / cap.capture
         folder.mkdir(parents=True, exist_ok=True)
         write_image(folder / "left.png", cap.view.left)

@@ -199,20 +199,37 @@ class TableStore:
                 use. The table is unchanged then.
             StoreLockedError: another process kept the DuckDB file locked.
         """
-        check_identifier(table, "table")
-        if not isinstance(rows, pd.DataFrame):
-            raise ValueError(f"rows must be a pandas DataFrame (got {type(rows).__name__})")
-        key = _check_key(key)
+        key = _check_part(table, rows, key)
         if len(rows) == 0:
             self._backend.delete(table, key)
             return 0
-        _check_columns(rows)
-        for column in key:
-            if column not in rows.columns:
-                raise ValueError(f"table {table!r}: rows lack the key column {column!r}")
-        if table in TABLES:
-            validate_rows(table, rows)
         return self._backend.replace(table, rows, key)
+
+    def replace_partitions(
+        self, parts: Sequence[tuple[str, pd.DataFrame, Mapping[str, object]]]
+    ) -> list[int]:
+        """Replace several partitions, possibly of several tables, each as :meth:`replace_partition`.
+
+        DuckDB file: one connection and one transaction for all of them (a batch of captures
+        writes its rows at once), so either every partition is replaced or none is. Parquet:
+        one atomic file replacement per partition, in order (a failure leaves the earlier ones
+        replaced and the later ones as they were).
+
+        Args:
+            parts: ``(table, rows, key)`` triples; empty ``rows`` delete the partition.
+
+        Returns:
+            The number of rows inserted per part.
+        """
+        checked = [(table, rows, _check_part(table, rows, key)) for table, rows, key in parts]
+        if not checked:
+            return []
+        if isinstance(self._backend, _DuckDBFile):
+            return self._backend.replace_many(checked)
+        return [
+            self._backend.replace(t, r, k) if len(r) else 0 * self._backend.delete(t, k)
+            for t, r, k in checked
+        ]
 
     def delete_partition(self, table: str, key: Mapping[str, object]) -> int:
         """Delete the rows of one partition (``key`` as in :meth:`replace_partition`).
@@ -362,22 +379,29 @@ class _DuckDBFile:
                 raise
         return inserted
 
-    def delete(self, table: str, key: dict[str, object]) -> int:
-        if not self.path.exists():
-            return 0
+    def replace_many(self, parts: list[tuple[str, pd.DataFrame, dict[str, object]]]) -> list[int]:
         with self._connect(read_only=False) as con:
-            columns = _table_columns(con, table)
-            if columns is None:
-                return 0
-            where, params = _key_clause(table, key, columns)
             _run(con, "BEGIN TRANSACTION")
             try:
-                deleted = _run(con, f"DELETE FROM {_q(table)} WHERE {where}", params)[0][0]
+                inserted = [_replace(con, t, r, k) if len(r) else 0 * _delete(con, t, k) for t, r, k in parts]
                 _run(con, "COMMIT")
             except BaseException:
                 _run(con, "ROLLBACK")
                 raise
-        return int(deleted)
+        return inserted
+
+    def delete(self, table: str, key: dict[str, object]) -> int:
+        if not self.path.exists():
+            return 0
+        with self._connect(read_only=False) as con:
+            _run(con, "BEGIN TRANSACTION")
+            try:
+                deleted = _delete(con, table, key)
+                _run(con, "COMMIT")
+            except BaseException:
+                _run(con, "ROLLBACK")
+                raise
+        return deleted
 
     # ----------------------------------------------------------------------------- listing
 
@@ -578,6 +602,31 @@ def _replace(con: duckdb.DuckDBPyConnection, table: str, rows: pd.DataFrame, key
         return inserted
     finally:
         con.unregister(_ROWS_VIEW)
+
+
+def _check_part(table: str, rows: pd.DataFrame, key: Mapping[str, object]) -> dict[str, object]:
+    """The checks of :meth:`TableStore.replace_partition` (empty ``rows``: only name and key); the key."""
+    check_identifier(table, "table")
+    if not isinstance(rows, pd.DataFrame):
+        raise ValueError(f"rows must be a pandas DataFrame (got {type(rows).__name__})")
+    checked = _check_key(key)
+    if len(rows):
+        _check_columns(rows)
+        for column in checked:
+            if column not in rows.columns:
+                raise ValueError(f"table {table!r}: rows lack the key column {column!r}")
+        if table in TABLES:
+            validate_rows(table, rows)
+    return checked
+
+
+def _delete(con: duckdb.DuckDBPyConnection, table: str, key: dict[str, object]) -> int:
+    """Delete one partition's rows inside an open transaction (0 when the table does not exist)."""
+    columns = _table_columns(con, table)
+    if columns is None:
+        return 0
+    where, params = _key_clause(table, key, columns)
+    return int(_run(con, f"DELETE FROM {_q(table)} WHERE {where}", params)[0][0])
 
 
 def _insert(con: duckdb.DuckDBPyConnection, table: str, columns: list[str]) -> int:

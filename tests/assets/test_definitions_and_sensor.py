@@ -5,6 +5,7 @@ from __future__ import annotations
 import dagster as dg
 
 from smallcrop_pipelines.assets.captures import CAPTURES
+from smallcrop_pipelines.capture.layout import discover_captures
 from smallcrop_pipelines.definitions import build_definitions, defs
 from smallcrop_pipelines.resources.cameras import ReplayStereoCamera
 from smallcrop_pipelines.runner import open_instance
@@ -73,6 +74,15 @@ def evaluate(sensor, instance, root, cursor=None):
     return result, added
 
 
+def covered(request, instance) -> list[str]:
+    """The captures a run request materialises: its partition, or its range of partitions."""
+    if request.partition_key is not None:
+        return [request.partition_key]
+    order = instance.get_dynamic_partitions(CAPTURES.name)
+    start = order.index(request.tags["dagster/asset_partition_range_start"])
+    return order[start : order.index(request.tags["dagster/asset_partition_range_end"]) + 1]
+
+
 def test_sensor_registers_each_new_capture_exactly_once(capture_root, tmp_path):
     instance = open_instance(tmp_path / "out")
     d = build_definitions(capture_root, tmp_path / "out")
@@ -81,7 +91,11 @@ def test_sensor_registers_each_new_capture_exactly_once(capture_root, tmp_path):
 
     first, added = evaluate(sensor, instance, capture_root)
     assert len(added) == 3
-    assert {r.partition_key for r in first.run_requests} == set(added)
+    # the two fruitlet captures share a run (a partition range); the sorghum capture needs other assets
+    assert len(first.run_requests) == 2
+    runs = [covered(r, instance) for r in first.run_requests]
+    assert sorted(k for keys in runs for k in keys) == sorted(added)
+    assert sorted(len(keys) for keys in runs) == [1, 2]
     assert all(dg.AssetKey("disparities") in r.asset_selection for r in first.run_requests)
 
     second, added_again = evaluate(sensor, instance, capture_root, first.cursor)
@@ -94,7 +108,11 @@ def test_sensor_registers_each_new_capture_exactly_once(capture_root, tmp_path):
     third, added_new = evaluate(sensor, instance, capture_root, second.cursor)
     assert len(added_new) == 1 and added_new[0].startswith("2024-05-09__")
     assert len(instance.get_dynamic_partitions(CAPTURES.name)) == 4
-    assert len(third.run_requests) == 4
+    # the new capture was registered after the sorghum one, so it is not in the fruitlet range
+    assert sorted(k for r in third.run_requests for k in covered(r, instance)) == sorted(
+        instance.get_dynamic_partitions(CAPTURES.name)
+    )
+    assert len(third.run_requests) == 3
 
 
 def test_sensor_skips_when_everything_is_done(capture_root, tmp_path):
@@ -107,7 +125,8 @@ def test_sensor_skips_when_everything_is_done(capture_root, tmp_path):
     instance = open_instance(out)
     sensor = build_definitions(capture_root, out).resolve_sensor_def("capture_sensor")
     result, added = evaluate(sensor, instance, capture_root)
-    assert added == [] and len(result.run_requests) == 2
+    assert added == [] and len(result.run_requests) == 1
+    assert len(covered(result.run_requests[0], instance)) == 2
     assert {k.path[-1] for k in result.run_requests[0].asset_selection} == {
         "cluster_tags",
         "fruitlet_masks",
@@ -118,3 +137,30 @@ def test_sensor_skips_when_everything_is_done(capture_root, tmp_path):
     result, added = evaluate(sensor, instance, capture_root)
     assert added == [] and result.run_requests == []
     assert "no new or changed captures" in result.skip_reason.skip_message
+
+
+def test_failure_sensor_records_a_failed_capture_run(capture_root, tmp_path):
+    from smallcrop_pipelines.storage.tables import TableStore
+
+    out = tmp_path / "out"
+    instance = open_instance(out)
+    d = build_definitions(capture_root, out)
+    ref = next(r for r in discover_captures(capture_root)[0] if r.relpath == "fruitlets/2024-05-01/c2")
+    (capture_root / ref.relpath / "left.png").write_bytes(b"not a png")
+    instance.add_dynamic_partitions(CAPTURES.name, [ref.key])
+    result = d.resolve_job_def("captures").execute_in_process(
+        instance=instance, partition_key=ref.key, raise_on_error=False
+    )
+    assert not result.success
+    failure = next(e for e in result.all_events if e.event_type == dg.DagsterEventType.RUN_FAILURE)
+    context = dg.build_run_status_sensor_context(
+        sensor_name="capture_failure_sensor",
+        dagster_event=failure,
+        dagster_instance=instance,
+        dagster_run=instance.get_run_by_id(result.run_id),
+        resources={"camera": ReplayStereoCamera(root=str(capture_root)), "tables": d.resources["tables"]},
+    ).for_run_failure()
+    d.resolve_sensor_def("capture_failure_sensor")(context)
+    row = TableStore(out / "smallcrop.duckdb").read("captures", {"capture_key": ref.key})
+    assert list(row["status"]) == ["failed"]
+    assert row["error"].iloc[0].startswith("rectified_frames: ") and "left.png" in row["error"].iloc[0]

@@ -118,6 +118,7 @@ def test_incremental_runs_only_new_or_changed(capture_root, tmp_path):
     # a changed pose re-runs frame_poses only, never the stereo chain
     key = next(r.key for r in discover_captures(capture_root)[0] if r.relpath == "sorghum/p01/f000")
     before = arrays.attrs("disparities", key)
+    n_disp = len(instance.fetch_materializations(dg.AssetKey("disparities"), limit=100).records)
     pose = np.eye(4)
     pose[2, 3] = 0.5
     write_pose(capture_root / "sorghum" / "p01" / "f000" / "pose.txt", pose)
@@ -126,8 +127,7 @@ def test_incremental_runs_only_new_or_changed(capture_root, tmp_path):
     assert any("frame_poses" in m and "disparities" not in m for m in messages if "sorghum/p01/f000" in m)
     np.testing.assert_array_equal(arrays.read_array("frame_poses", key, "T_world_camera"), pose)
     assert arrays.attrs("disparities", key) == before
-    n_disp = len(instance.fetch_materializations(dg.AssetKey("disparities"), limit=100).records)
-    assert n_disp == 4
+    assert len(instance.fetch_materializations(dg.AssetKey("disparities"), limit=100).records) == n_disp
 
 
 def corrupt(root, relpath, how):

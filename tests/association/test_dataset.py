@@ -11,7 +11,7 @@ from smallcrop_pipelines.association.dataset import (
     noisy_disparity,
     record_from_labelled,
     save_records,
-    sim_levels,
+    season_specs,
     training_pairs,
     truth_partners,
 )
@@ -39,14 +39,14 @@ def test_noisy_disparity_has_noise_holes_at_edges_and_stays_close():
     assert np.median(np.abs(disp[ok] - truth[ok])) < 0.1
 
 
-def test_sim_levels_set_and_restore_the_simulator_constants():
+def test_season_specs_carry_the_simulator_levels_explicitly():
     from smallcrop_pipelines.sim import season
 
-    before = season.FRUIT_MOVE_STD_M
-    with sim_levels(HARD_LEVELS):
-        assert season.FRUIT_MOVE_STD_M == HARD_LEVELS.fruit_move_std_m
-        assert season.P_ABSCISE == HARD_LEVELS.p_abscise
-    assert season.FRUIT_MOVE_STD_M == before
+    specs = season_specs(1, 3, level_cycle=("default", "hard"))
+    assert specs[0].levels == season.DEFAULT_LEVELS == season.SeasonLevels()
+    assert specs[1].levels == HARD_LEVELS and specs[2].levels == season.DEFAULT_LEVELS
+    assert specs[0].key() != specs[2].key()  # other seed
+    assert season.DEFAULT_LEVELS.fruit_move_std_m == season.FRUIT_MOVE_STD_M  # nothing is patched
 
 
 def test_records_round_trip_and_give_the_features_of_the_full_capture(labelled_captures, tmp_path):
@@ -105,3 +105,39 @@ def test_a_capture_without_detections_still_makes_a_training_pair(labelled_captu
         s = make_sample(empty, other, GNNConfig(), TrainConfig(), rng)
         assert len(s.a) == 1 and s.labels.matches == () and s.labels.unmatched_a == ()
         assert len(s.labels.unmatched_b) == int(s.target_b.sum())
+
+
+def test_realistic_detector_faults_add_false_positives_and_wrong_classes_reproducibly():
+    """The training faults (REALISTIC_NOISE): false positives with fresh ids and no target flag,
+    part of the cluster classified out of it, scores in the classical detector's range; the same
+    seed gives the same detections; the light model is unchanged (no extra random draws)."""
+    from smallcrop_pipelines.association.dataset import (
+        NOISE_MODELS,
+        REALISTIC_NOISE,
+        SeasonSpec,
+        labelled_season,
+    )
+
+    assert not DetectionNoise().realistic and REALISTIC_NOISE.realistic
+    assert NOISE_MODELS["light"] == DetectionNoise()
+    heavy = DetectionNoise(
+        false_positives=(4.0, 4.0), p_part_flip=1.0, part_flip_share=(0.5, 0.5), score_mean_range=(0.5, 0.6)
+    )
+    spec = SeasonSpec(seed=4243, n_clusters=2, days=("2024-05-18",), width=640, height=480, noise=heavy)
+    caps = list(labelled_season(spec))
+    again = list(labelled_season(spec))
+    fp = np.concatenate([c.fruit_id < 0 for c in caps])
+    target = np.concatenate([c.target for c in caps])
+    assert fp.sum() >= 2 and not np.any(target[fp])
+    assert len({int(f) for c in caps for f in c.fruit_id}) == sum(len(c.fruit_id) for c in caps)  # ids unique
+    in_cluster = np.array([d.in_cluster for c in caps for d in c.obs.detections])
+    assert np.any(target & ~in_cluster)  # part of a cluster out of it
+    scores = np.array([d.score for c in caps for d in c.obs.detections])
+    assert np.all((scores >= 0.35) & (scores <= 1.0)) and scores.mean() < 0.7
+    for a, b in zip(caps, again, strict=True):
+        np.testing.assert_array_equal(a.fruit_id, b.fruit_id)
+        assert [d.score for d in a.obs.detections] == [d.score for d in b.obs.detections]
+    # every detection has a centre in the tag frame or none, never garbage
+    for c in caps:
+        ok = np.isfinite(c.obs.centres_tag_m).all(axis=1)
+        assert np.all(np.abs(c.obs.centres_tag_m[ok]) < 0.5)

@@ -66,3 +66,65 @@ def test_one_tag_only_and_one_to_one_matchers():
         build_tracks(
             [_obs(0, "a", [[0, 0, 0]]), _obs(1, "b", [[0, 0, 0], [1, 0, 0]])], lambda a, b: [(0, 0), (0, 1)]
         )
+
+
+def _sphere_disparity(rig, centre, radius, background_m=0.6):
+    """Disparity of a sphere (near surface) in front of a far wall, and its image mask."""
+    ys, xs = np.mgrid[: rig.height, : rig.width].astype(np.float64)
+    d = np.stack([(xs - rig.cx) / rig.fx, (ys - rig.cy) / rig.fy, np.ones_like(xs)], axis=-1)
+    d /= np.linalg.norm(d, axis=-1, keepdims=True)
+    b = d @ centre
+    disc = b**2 - (centre @ centre - radius**2)
+    hit = disc > 0
+    t = np.where(hit, b - np.sqrt(np.where(hit, disc, 0.0)), background_m / d[..., 2])
+    z = t * d[..., 2]
+    return (rig.fx * rig.baseline_m / z).astype(np.float32), hit
+
+
+def test_fruit_centre_is_the_median_3d_point_of_the_mask_and_ignores_occluders():
+    from smallcrop_pipelines.capture.rig import StereoRig
+    from smallcrop_pipelines.fruitlets.centres import (
+        MIN_CENTRE_POINTS,
+        camera_to_tag,
+        fruit_centre_camera,
+        fruit_centres_tag,
+    )
+
+    rig = StereoRig(320, 240, 400.0, 400.0, 160.0, 120.0, 160.0, 0.06)
+    centre, radius = np.array([0.01, -0.005, 0.3]), 0.01
+    disparity, hit = _sphere_disparity(rig, centre, radius)
+    det = FruitletDetection.from_full_mask(hit, 0.9, True)
+    c = fruit_centre_camera(det, disparity, rig)
+    assert c.shape == (3,)
+    # x, y near the sphere's centre (the visible cap leans towards the camera axis: < 1 mm); z on
+    # its visible surface (between the near pole and the centre)
+    assert np.allclose(c[:2], centre[:2], atol=6e-4)
+    assert centre[2] - radius < c[2] < centre[2] - 0.5 * radius
+    # a third of the fruit hidden by a leaf 10 cm nearer: the mask excludes the leaf, the centre barely moves
+    ys, xs = np.nonzero(hit)
+    leaf = np.zeros_like(hit)
+    leaf[ys[xs < np.quantile(xs, 0.33)], xs[xs < np.quantile(xs, 0.33)]] = True
+    occluded = disparity.copy()
+    occluded[leaf] = rig.fx * rig.baseline_m / 0.2
+    visible = FruitletDetection.from_full_mask(hit & ~leaf, 0.9, True)
+    c2 = fruit_centre_camera(visible, occluded, rig)
+    assert abs(c2[2] - c[2]) < 1e-3 and np.linalg.norm(c2[:2] - centre[:2]) < radius / 2
+    # invalid disparities are skipped; too few valid ones give NaN
+    holes = disparity.copy()
+    holes[ys[::2], xs[::2]] = np.nan
+    assert np.allclose(fruit_centre_camera(det, holes, rig), c, atol=1e-3)  # ~1 px at 0.3 m
+    sparse = np.full_like(disparity, np.nan)
+    sparse[ys[: MIN_CENTRE_POINTS - 1], xs[: MIN_CENTRE_POINTS - 1]] = disparity[
+        ys[: MIN_CENTRE_POINTS - 1], xs[: MIN_CENTRE_POINTS - 1]
+    ]
+    assert np.all(np.isnan(fruit_centre_camera(det, sparse, rig)))
+    # a mask reaching past the image border is clipped, not wrapped
+    edge = FruitletDetection(np.ones((20, 20), bool), (rig.width - 10, 5), 0.9, True)
+    assert np.all(np.isfinite(fruit_centre_camera(edge, disparity, rig)))
+    # tag frame: T maps tag to camera
+    T = np.eye(4)
+    T[:3, 3] = [0.0, 0.0, 0.25]
+    np.testing.assert_allclose(camera_to_tag(c[None], T)[0], c - [0, 0, 0.25])
+    both = fruit_centres_tag([det, visible], disparity, rig, T)
+    assert both.shape == (2, 3) and np.allclose(both[0], c - [0, 0, 0.25])
+    assert np.all(np.isnan(fruit_centres_tag([det], disparity, rig, None)))

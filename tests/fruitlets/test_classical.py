@@ -76,3 +76,129 @@ def test_an_occluder_in_front_is_left_out_of_the_fit():
 def test_an_empty_scene_gives_no_fruit():
     image, disparity, tag = _scene([])
     assert segment_fruitlets(image, disparity, RIG, tag) == []
+
+
+def test_a_flat_textured_disc_without_a_depth_bump_is_rejected():
+    """A round patch with the fruit's colour and outline but lying flat (a leaf-texture blob) has
+    no disparity bump; the same patch shaped as a sphere in depth is a fruit. (Fragments much
+    smaller than the disc may remain: their expected bump is within the disparity noise.)"""
+    diameter_m = 0.016  # a 16 mm disc: a sphere this size stands out 4 px of disparity at 0.25 m
+    image, disparity, tag = _scene([((300, 170), diameter_m / 2)])
+    fruits = segment_fruitlets(image, disparity, RIG, tag)
+    assert len(fruits) == 1 and fruits[0].bump_px > 0.5 * fruits[0].bump_expected_px
+    # flatten the disc's depth onto the plane of its rim
+    ys, xs = np.mgrid[: RIG.height, : RIG.width]
+    r_px = diameter_m / 2 * RIG.fx / Z_M
+    disc = (xs - 300) ** 2 + (ys - 170) ** 2 < r_px**2
+    flat = disparity.copy()
+    flat[disc] = RIG.fx * RIG.baseline_m / Z_M
+    found = segment_fruitlets(image, flat, RIG, tag)
+    assert all(min(f.ellipse[1]) < r_px for f in found)  # nothing of the disc's size (2 r_px)
+
+
+def test_a_fruit_crossed_by_a_stem_is_found_and_sized():
+    """A thin stem in front of the fruit (nearer, darker green) hides a band of its outline; the
+    rays into the stem are occluded and the fit on the rest gives the fruit's size."""
+    image, disparity, tag = _scene([((300, 170), 0.006)])
+    ys, xs = np.mgrid[: RIG.height, : RIG.width]
+    stem = np.abs((xs - 300) + 0.5 * (ys - 170) - 8) < 2.5  # a 5 px wide slanted stem
+    image[stem] = (60, 120, 40)
+    disparity[stem] = RIG.fx * RIG.baseline_m / (Z_M - 0.02)
+    fruits = segment_fruitlets(image, disparity, RIG, tag)
+    fruit = min(fruits, key=lambda f: np.hypot(*(f.centre_px - [300, 170])))
+    assert np.hypot(*(fruit.centre_px - [300, 170])) < 3.0
+    s = size_detection(fruit.detection, disparity, RIG)
+    assert s.diameter_mm == pytest.approx(12.0 * (1 - 0.006 / Z_M), rel=0.08)
+
+
+def test_an_outsized_detection_in_a_cluster_is_dropped():
+    """A cluster of 6 mm fruit and one 'fruit' over twice their size: the fruitlets of one cluster
+    are of one growth stage, so the outsized one is not kept."""
+    small = [((250, 120), 0.003), ((300, 110), 0.003), ((350, 125), 0.003)]
+    image, disparity, tag = _scene([*small, ((300, 165), 0.008)])  # 2.3 cm from its neighbours
+    fruits = segment_fruitlets(image, disparity, RIG, tag)
+    assert len(fruits) == 3
+    assert all(abs(f.centre_px[1] - 165) > 30 for f in fruits)
+
+
+def test_the_batched_sampler_handles_more_points_than_remap_takes():
+    from smallcrop_pipelines.fruitlets.classical import _sample
+
+    img = np.arange(20 * 30, dtype=np.float32).reshape(20, 30)
+    xs = np.tile(np.arange(29, dtype=np.float32), 40_000 // 29 + 1)[:40_000]  # inside the image
+    ys = np.full(40_000, 5.0, np.float32)
+    out = _sample(img, xs.reshape(200, 200), ys.reshape(200, 200))
+    assert out.shape == (200, 200)
+    np.testing.assert_allclose(out.ravel(), img[5, xs.astype(int)])
+
+
+def _fruit(u, v, diameter_px, disparity_px, score=0.5):
+    from smallcrop_pipelines.fruitlets.classical import ClassicalFruit
+    from smallcrop_pipelines.fruitlets.detections import FruitletDetection
+
+    det = FruitletDetection(np.ones((3, 3), dtype=bool), (int(u), int(v)), score, False)
+    ellipse = ((u, v), (diameter_px, diameter_px), 0.0)
+    return ClassicalFruit(det, np.array([u, v]), np.zeros((8, 2)), np.zeros(8, bool), ellipse, disparity_px)
+
+
+def test_a_blob_nested_in_a_better_fruit_is_dropped_touching_fruit_are_kept():
+    """Two fruitlets cannot interpenetrate: a patch on a fruit (its sphere's centre inside the
+    fruit's) goes, a touching neighbour (centres R_a + R_b apart) stays."""
+    from smallcrop_pipelines.fruitlets.classical import _drop_nested
+
+    d = RIG.fx * RIG.baseline_m / Z_M
+    fruit = _fruit(300, 170, 40, d, score=0.8)
+    patch = _fruit(306, 168, 14, d, score=0.6)  # a blush on the fruit, at its surface's depth
+    neighbour = _fruit(341, 170, 40, d, score=0.5)  # touching it (centres 41 px apart)
+    no_depth = _fruit(304, 172, 14, float("nan"), score=0.4)  # cannot be placed: kept
+    kept = _drop_nested([fruit, patch, neighbour, no_depth], RIG)
+    assert kept == [fruit, neighbour, no_depth]
+
+
+def test_a_detection_without_disparity_does_not_pick_the_tagged_cluster():
+    """A detection without a disparity of its own is placed at the tag's depth, so it would be the
+    one nearest the tag; the cluster is chosen among the placed detections instead."""
+    from smallcrop_pipelines.fruitlets.classical import ClassicalParams, _classify_clusters
+
+    image, disparity, tag = _scene([])
+    d = RIG.fx * RIG.baseline_m / Z_M
+    cluster = [_fruit(300 + 30 * i, 170, 25, d) for i in range(3)]  # 3-D: 1.25 cm apart, 1.9 cm from the tag
+    stray = _fruit(120, 170, 25, float("nan"))  # right beside the tag, no disparity
+    out = _classify_clusters([*cluster, stray], disparity, RIG, tag, ClassicalParams())
+    assert [f.detection.in_cluster for f in out] == [True, True, True, False]
+
+
+def test_a_sphere_without_valid_disparity_inside_is_rejected():
+    """A round patch whose inside SGBM could not match (a shadow between fruit) is not a fruit."""
+    image, disparity, tag = _scene([((300, 170), 0.006)])
+    assert len(segment_fruitlets(image, disparity, RIG, tag)) == 1
+    ys, xs = np.mgrid[: RIG.height, : RIG.width]
+    r_px = 0.006 * RIG.fx / Z_M
+    holed = disparity.copy()
+    rho = np.hypot(xs - 300, ys - 170) / r_px
+    holed[(rho < 0.8) & ((rho < 0.25) | (rho > 0.35))] = np.nan  # a thin ring of matches remains
+    assert segment_fruitlets(image, holed, RIG, tag) == []
+
+
+def test_merged_coarse_and_remaining_rays_equal_one_full_trace():
+    from smallcrop_pipelines.fruitlets.classical import (
+        ClassicalParams,
+        _merge_rays,
+        _shading_invariant,
+        _trace,
+    )
+
+    image, disparity, _ = _scene([((300, 170), 0.012)])  # radius 28.8 px: full-pass step 1 px
+    p = ClassicalParams()
+    feats = _shading_invariant(image)
+    xs, ys, r = np.array([300.0, 150.0]), np.array([170.0, 250.0]), 28.8
+    coarse = np.arange(0, p.n_rays, 3)
+    rest = np.setdiff1d(np.arange(p.n_rays), coarse)
+    a, ref = _trace(feats, disparity, xs, ys, r, p, image.shape[:2], rays=coarse, step=1.0)
+    keep = np.array([True, True])
+    b, _ = _trace(feats, disparity, xs, ys, r, p, image.shape[:2], rays=rest, ref=ref)
+    full, _ = _trace(feats, disparity, xs, ys, r, p, image.shape[:2], ref=ref)
+    merged = _merge_rays(a, keep, coarse, b, rest, p.n_rays)
+    np.testing.assert_allclose(merged.boundary, full.boundary, atol=1e-4)
+    np.testing.assert_array_equal(merged.step, full.step)
+    np.testing.assert_array_equal(merged.fruit_d, full.fruit_d)

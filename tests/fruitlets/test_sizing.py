@@ -4,7 +4,7 @@ import numpy as np
 
 from smallcrop_pipelines.capture.rig import StereoRig
 from smallcrop_pipelines.fruitlets.detections import FruitletDetection
-from smallcrop_pipelines.fruitlets.sizing import NO_DISPARITY, centre_disparity, size_detection
+from smallcrop_pipelines.fruitlets.sizing import FLAT_OUTLINE, NO_DISPARITY, centre_disparity, size_detection
 
 RIG = StereoRig(
     width=200, height=160, fx=1000.0, fy=1000.0, cx=100.0, cy=80.0, cx_right=100.0, baseline_m=0.06
@@ -30,14 +30,25 @@ def test_contour_fit_gives_the_diameter_from_minor_axis_baseline_and_disparity()
 
 def test_fit_points_are_used_when_given_and_the_max_disparity_of_the_window_decides():
     theta = np.linspace(0, 2 * math.pi, 40, endpoint=False)
-    pts = np.column_stack([100 + 20 * np.cos(theta), 80 + 12 * np.sin(theta)])  # 40 x 24 px ellipse
+    pts = np.column_stack([100 + 14 * np.cos(theta), 80 + 12 * np.sin(theta)])  # 28 x 24 px ellipse
     det = FruitletDetection(_disc_mask(100, 80, 5)[70:91, 90:111], (90, 70), 0.8, True, fit_points=pts)
     disparity = np.full((160, 200), 150.0, dtype=np.float32)
     disparity[80, 100] = 160.0  # the fruit's nearest point
     s = size_detection(det, disparity, RIG)
-    assert abs(s.major_px - 40) < 1e-3 and abs(s.minor_px - 24) < 1e-3
+    assert abs(s.major_px - 28) < 1e-3 and abs(s.minor_px - 24) < 1e-3
     assert s.disparity_px == 160.0
     assert abs(s.diameter_mm - 24 * 0.06 / 160.0 * 1000) < 1e-6
+
+
+def test_an_outline_flatter_than_a_fruitlet_gives_no_size_and_says_why():
+    theta = np.linspace(0, 2 * math.pi, 40, endpoint=False)
+    pts = np.column_stack([100 + 20 * np.cos(theta), 80 + 12 * np.sin(theta)])  # 40 x 24: ratio 0.6
+    det = FruitletDetection(_disc_mask(100, 80, 5)[70:91, 90:111], (90, 70), 0.8, True, fit_points=pts)
+    s = size_detection(det, np.full((160, 200), 150.0, dtype=np.float32), RIG)
+    assert math.isnan(s.diameter_mm) and s.outcome.startswith(FLAT_OUTLINE) and "0.60 < 0.80" in s.outcome
+    assert abs(s.minor_px - 24) < 1e-3 and s.disparity_px == 150.0  # measured, only not taken as a size
+    loose = size_detection(det, np.full((160, 200), 150.0, dtype=np.float32), RIG, min_axis_ratio=0.5)
+    assert loose.outcome is None and abs(loose.diameter_mm - 24 * 0.06 / 150.0 * 1000) < 1e-6
 
 
 def test_no_valid_disparity_at_the_centre_gives_no_size_and_says_why():

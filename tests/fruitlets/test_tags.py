@@ -44,6 +44,74 @@ def test_no_tag_and_two_ids_are_reported_not_guessed():
         cluster_tag(detect_tags(_canvas((3, 10, 10), (5, 200, 120))), "x.png")
 
 
+def _tilted_tag(rig=RIG, degrees=20.0, depth=0.3, half=0.02):
+    """A tag plane through (0, 0, depth) with its normal tilted about y, its detection (corners
+    from its geometry), its corners in the camera, its normal and its exact disparity map."""
+    a = np.deg2rad(degrees)
+    R = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+    t = np.array([0.0, 0.0, depth])
+    local = np.array([[-half, half, 0], [half, half, 0], [half, -half, 0], [-half, -half, 0]])
+    corners_cam = local @ R.T + t
+    px = np.column_stack(
+        [
+            corners_cam[:, 0] / corners_cam[:, 2] * rig.fx + rig.cx,
+            corners_cam[:, 1] / corners_cam[:, 2] * rig.fy + rig.cy,
+        ]
+    )
+    tag = TagDetection(1, px, px.mean(axis=0), 0, 80.0)
+    ys, xs = np.mgrid[: rig.height, : rig.width].astype(np.float64)
+    rays = np.stack([(xs - rig.cx) / rig.fx, (ys - rig.cy) / rig.fy, np.ones_like(xs)], axis=-1)
+    n = R[:, 2]
+    z = (n @ t) / (rays @ n)
+    disparity = (rig.fx * rig.baseline_m / z).astype(np.float32)
+    return tag, corners_cam, n, disparity
+
+
+def test_tag_pose_ignores_an_outlier_blob_inside_the_quad():
+    """A leaf in front of a third of the tag (much nearer than the plane) must not tilt the pose."""
+    tag, corners_cam, n, disparity = _tilted_tag()
+    c = tag.corners_px
+    x0, x1 = int(c[:, 0].min()), int(c[:, 0].max())
+    y0, y1 = int(c[:, 1].min()), int(c[:, 1].max())
+    blob = disparity.copy()
+    yy, xx = np.mgrid[: RIG.height, : RIG.width]
+    leaf = (xx - (x0 + 0.3 * (x1 - x0))) ** 2 + (yy - (y0 + 0.35 * (y1 - y0))) ** 2 < (0.3 * (x1 - x0)) ** 2
+    blob[leaf] = blob[leaf] * 1.15 + 0.05 * (xx[leaf] - x0)  # a nearer, differently tilted surface
+    inside = tag_mask(tag, blob.shape, margin=-0.05)
+    assert 0.2 < (leaf & inside).sum() / inside.sum() < 0.45
+    T = tag_pose_from_stereo(tag, blob, RIG)
+    assert T is not None
+    assert np.degrees(np.arccos(min(1.0, abs(T[:3, 2] @ n)))) < 0.5
+    assert np.allclose(T[:3, 3], corners_cam.mean(axis=0), atol=5e-4)
+    # the same tag with noisy disparities and a few wild ones: still the plane
+    rng = np.random.default_rng(3)
+    noisy = (disparity + rng.normal(0, 0.2, disparity.shape)).astype(np.float32)
+    wild = rng.random(disparity.shape) < 0.05
+    noisy[wild] += rng.normal(0, 15, wild.sum()).astype(np.float32)
+    T = tag_pose_from_stereo(tag, noisy, RIG)
+    assert T is not None and np.degrees(np.arccos(min(1.0, abs(T[:3, 2] @ n)))) < 2.0
+
+
+def test_tag_pose_reads_only_the_quad_and_is_fast_on_a_full_size_capture():
+    import time
+
+    rig = StereoRig(1440, 1080, 1700.0, 1700.0, 720.0, 540.0, 720.0, 0.06)
+    tag, corners_cam, n, disparity = _tilted_tag(rig)
+    T = tag_pose_from_stereo(tag, disparity, rig)
+    assert T is not None and np.allclose(T[:3, 3], corners_cam.mean(axis=0), atol=1e-4)
+    # pixels outside the quad do not matter
+    outside = ~tag_mask(tag, disparity.shape, margin=0.0)
+    scrambled = disparity.copy()
+    scrambled[outside] = np.nan
+    np.testing.assert_allclose(tag_pose_from_stereo(tag, scrambled, rig), T, atol=1e-12)
+    best = float("inf")
+    for _ in range(5):
+        start = time.perf_counter()
+        tag_pose_from_stereo(tag, disparity, rig)
+        best = min(best, time.perf_counter() - start)
+    assert best < 0.02  # ~4 ms on the shared 2-core machine (a 220 px tag); the full-image fit took ~60 ms
+
+
 def test_tag_pose_from_stereo_recovers_a_tilted_plane():
     # tag plane through (0, 0, 0.3) with normal tilted 20 degrees about y; corners from its geometry
     a = np.deg2rad(20)

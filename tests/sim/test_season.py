@@ -319,3 +319,41 @@ def test_long_season_grows_past_25_mm():
             for b in fruit[:i]:
                 gap = np.linalg.norm(a.centre_m - b.centre_m) - (a.diameter_mm + b.diameter_mm) / 2000
                 assert gap > 0, "grown fruit must stay in the room the scene reserved for them"
+
+
+def test_levels_are_parameters_with_the_simulators_defaults(captures):
+    """Wind, falls and occlusion are a ``SeasonLevels`` argument (no module patching): the default
+    gives the same season as before, other levels change only what they say."""
+    from smallcrop_pipelines.sim.season import DEFAULT_LEVELS, SeasonLevels
+
+    assert DEFAULT_LEVELS == SeasonLevels(
+        fruit_move_std_m=season_mod.FRUIT_MOVE_STD_M,
+        plant_move_std_m=season_mod.PLANT_MOVE_STD_M,
+        p_abscise=season_mod.P_ABSCISE,
+        slow_fraction=season_mod.SLOW_FRACTION,
+        occluding_leaves=season_mod.OCCLUDING_LEAVES,
+    )
+    explicit = list(iter_fruitlet_season(**KW, levels=SeasonLevels()))
+    assert [c.rows for c in explicit] == [c.rows for c in captures]
+    assert all(np.array_equal(a.view.left, b.view.left) for a, b in zip(explicit, captures, strict=True))
+
+    camera = default_camera(320, 240)
+    falls = SeasonLevels(p_abscise=1.0, slow_fraction=(1.0, 1.0))
+    for _, growth, _ in season_mod._plants(3, DAYS, 2, camera, falls)[1]:
+        assert all(g.slow and g.abscission_day is not None for g in growth)  # every fruit slow, all fall
+    none = season_mod._plants(3, DAYS, 2, camera, SeasonLevels(occluding_leaves=(0, 0)))[1]
+    five = season_mod._plants(3, DAYS, 2, camera, SeasonLevels(occluding_leaves=(5, 5)))[1]
+    for (b0, _, _), (b5, _, _) in zip(none, five, strict=True):
+        assert 0 < len(b5.objects) - len(b0.objects) <= 5  # only the extra leaves differ
+        assert all(o.kind == "leaf" for o in b5.objects[len(b0.objects) :])
+
+    still = SeasonLevels(fruit_move_std_m=0.0, plant_move_std_m=0.0)
+    _, plants, _ = season_mod._plants(1, DAYS, 4, camera, still)
+    base, growth, _ = plants[0]
+    scene, _ = season_mod._day_scene(base, growth, DAYS[1], DAYS[0], np.random.default_rng(0), still)
+    assert np.allclose(scene.tags[0].T_world_tag, base.tags[0].T_world_tag)  # no wind: the tag stays
+
+    with pytest.raises(ValueError):
+        SeasonLevels(p_abscise=1.5)
+    with pytest.raises(ValueError):
+        SeasonLevels(occluding_leaves=(4, 2))

@@ -1,0 +1,268 @@
+"""Classical fruitlet detector benchmark: recall, precision, sizing and speed, without Dagster.
+
+Run ``.venv/bin/python benchmarks/detection.py [--seeds 101,202] [--clusters 6] [--days 2]
+[--compare] [--limit N]``. Per seed it
+
+1. simulates a small season (:func:`smallcrop_pipelines.sim.season.simulate_fruitlet_season`,
+   1440×1080, one capture per cluster per day; ``--days 2`` gives the thesis' days 1 and 8) and
+   caches the captures, their SGBM disparities and cluster tags under ``/tmp/det_cache/`` (so a
+   second run only segments);
+2. per capture runs the in-process chain of the fruitlet pipeline: the left image
+   (``ReplayStereoCamera.read``), ``SgbmDisparity().compute`` over the pipeline's fruitlet search range,
+   ``detect_tags`` + ``cluster_tag``, :func:`~smallcrop_pipelines.fruitlets.classical.segment_fruitlets`
+   and :func:`~smallcrop_pipelines.fruitlets.sizing.size_detection`, timing the segmentation;
+3. builds a ``fruitlet_sizes``-like frame and scores it with
+   :mod:`smallcrop_pipelines.evaluation.fruitlets` (the matching the real benchmark uses).
+
+``--compare`` also runs the committed (``git show HEAD:``) version of the classical module on the
+same captures in the same process and prints both rows and the speed ratio. Never develop on
+the held-out seed 52021 (``benchmarks/fruitlets.py``) or the association test seeds 9000–9101.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import math
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from smallcrop_pipelines.evaluation.fruitlets import (  # noqa: E402
+    _clean_sizes,
+    _clean_truth,
+    _joined,
+    detection_metrics,
+    load_truth,
+    match_detections,
+    size_errors,
+)
+from smallcrop_pipelines.fruitlets.sizing import size_detection, size_record  # noqa: E402
+from smallcrop_pipelines.fruitlets.tags import TagDetection  # noqa: E402
+
+CACHE = Path("/tmp/det_cache")
+DAYS = ("2021-05-18", "2021-05-21", "2021-05-23", "2021-05-25")  # thesis days 1, 4, 6, 8
+FORBIDDEN = {52_021, *range(9000, 9102)}
+
+
+def _days(n: int) -> list[str]:
+    if n == 1:
+        return [DAYS[0]]
+    if n == 2:
+        return [DAYS[0], DAYS[3]]
+    return list(DAYS[:n])
+
+
+def prepare(seed: int, clusters: int, n_days: int) -> tuple[Path, list[dict]]:
+    """Simulate (once) and return the cache folder and its per-capture records."""
+    from smallcrop_pipelines.assets.stereo import StereoConfig
+    from smallcrop_pipelines.fruitlets.tags import cluster_tag, detect_tags
+    from smallcrop_pipelines.resources.cameras import ReplayStereoCamera
+    from smallcrop_pipelines.resources.disparity import SgbmDisparity
+    from smallcrop_pipelines.sim.season import simulate_fruitlet_season
+
+    stereo = StereoConfig()  # the pipeline's own search range for fruitlet captures
+    distance, tolerance = stereo.working_distance_m("fruitlets"), stereo.depth_tolerance("fruitlets")
+    folder = CACHE / f"s{seed}_c{clusters}_d{n_days}_w{distance:g}_t{tolerance:g}"
+    done = folder / "done"
+    if not done.exists():
+        folder.mkdir(parents=True, exist_ok=True)
+        t0 = time.perf_counter()
+        simulate_fruitlet_season(
+            folder / "captures", folder / "truth", n_clusters=clusters, days=_days(n_days), seed=seed
+        )
+        camera = ReplayStereoCamera(root=str(folder / "captures"))
+        sgbm = SgbmDisparity()
+        for ref in camera.captures():
+            frame = camera.read(ref.relpath)
+            disp = sgbm.compute(
+                frame.left, frame.right, frame.rig, working_distance_m=distance, depth_tolerance=tolerance
+            )
+            tags = detect_tags(frame.left)
+            try:
+                tag = cluster_tag(tags, ref.relpath)
+            except Exception:  # no usable tag: the pipeline does not segment this capture
+                continue
+            np.savez_compressed(
+                folder / (ref.relpath.replace("/", "__") + ".npz"),
+                disparity=disp,
+                corners=tag.corners_px,
+                tag=np.array([tag.tag_id, tag.hamming, tag.decision_margin], dtype=np.float64),
+            )
+        done.write_text("ok")
+        print(f"[seed {seed}] simulated + disparities in {time.perf_counter() - t0:.0f} s", flush=True)
+    camera = ReplayStereoCamera(root=str(folder / "captures"))
+    records = []
+    for npz in sorted(folder.glob("*.npz")):
+        relpath = npz.stem.replace("__", "/")
+        z = np.load(npz)
+        c = z["corners"]
+        tid, ham, margin = z["tag"]
+        frame = camera.read(relpath)
+        parts = relpath.split("/")
+        records.append(
+            {
+                "relpath": relpath,
+                "day": parts[-2],
+                "capture": parts[-1],
+                "left": frame.left,
+                "rig": frame.rig,
+                "disparity": z["disparity"],
+                "tag": TagDetection(int(tid), c, c.mean(axis=0), int(ham), float(margin)),
+            }
+        )
+    return folder, records
+
+
+def head_module():
+    """The committed classical module, imported from ``git show HEAD:``."""
+    src = subprocess.run(
+        ["git", "show", "HEAD:smallcrop_pipelines/fruitlets/classical.py"],
+        cwd=REPO,
+        check=True,
+        capture_output=True,
+        text=True,
+    ).stdout
+    path = Path(tempfile.gettempdir()) / "classical_head.py"
+    path.write_text(src, encoding="utf-8")
+    spec = importlib.util.spec_from_file_location("classical_head", path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules["classical_head"] = mod  # dataclasses look their module up
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def run(segment, records: list[dict]) -> tuple[pd.DataFrame, list[float]]:
+    rows, times = [], []
+    for rec in records:
+        t0 = time.perf_counter()
+        fruits = segment(rec["left"], rec["disparity"], rec["rig"], rec["tag"])
+        times.append(time.perf_counter() - t0)
+        for i, f in enumerate(fruits):
+            det = f.detection
+            s = size_detection(det, rec["disparity"], rec["rig"])
+            rows.append(
+                {
+                    "day": rec["day"],
+                    "capture": rec["capture"],
+                    "detection_id": i,
+                    **size_record(det, s),
+                    "bump_px": getattr(f, "bump_px", math.nan),
+                    "bump_expected_px": getattr(f, "bump_expected_px", math.nan),
+                }
+            )
+    cols = ["day", "capture", "detection_id", "in_cluster", "score", "u_px", "v_px", "major_px"]
+    cols += ["minor_px", "disparity_px", "diameter_mm", "bump_px", "bump_expected_px"]
+    return pd.DataFrame(rows, columns=cols), times
+
+
+def score(sizes: pd.DataFrame, truth: pd.DataFrame, baseline_m: float) -> tuple[dict, pd.DataFrame]:
+    s, t = _clean_sizes(sizes), _clean_truth(truth)
+    joined = _joined(match_detections(s, t, baseline_m=baseline_m), s, t)
+    extra = s[["day", "capture", "detection_id", "score", "bump_px", "bump_expected_px"]]
+    joined = joined.merge(
+        extra.astype({"detection_id": "Int64"}), on=["day", "capture", "detection_id"], how="left"
+    )
+    det = detection_metrics(joined)
+    m = joined[joined["target"] & joined["detection_id"].notna()]
+    err = (m["diameter_mm_det"] - m["diameter_mm_truth"]).to_numpy(float)
+    err = err[np.isfinite(err)]
+    _, fit = size_errors(joined)
+    out = {
+        "recall_target": det["recall_target"],
+        "recall": det["recall"],
+        "precision": det["precision"],
+        "precision_in": det["precision_in_cluster"],
+        "class_acc": det["classification_accuracy"],
+        "mae": float(np.mean(np.abs(err))) if err.size else math.nan,
+        "bias": float(np.mean(err)) if err.size else math.nan,
+        "std": float(np.std(err, ddof=1)) if err.size > 1 else math.nan,
+        "n_target": det["n_target"],
+        "n_det": det["n_detections"],
+        "n_in": det["n_in_cluster_detections"],
+    }
+    return out, joined
+
+
+HEADER = (
+    f"{'version':<8} {'seed':>5} {'caps':>4} {'nT':>4} {'recT':>6} {'recAll':>6} {'prec':>6} {'precIn':>6} "
+    f"{'class':>6} {'MAE':>5} {'bias':>6} {'std':>5} {'nDet':>5} {'ms/cap':>7}"
+)
+
+
+def line(name: str, seed: object, n_caps: int, m: dict, ms: float) -> str:
+    return (
+        f"{name:<8} {seed!s:>5} {n_caps:>4} {m['n_target']:>4} {100 * m['recall_target']:6.1f} "
+        f"{100 * m['recall']:6.1f} {100 * m['precision']:6.1f} {100 * m['precision_in']:6.1f} "
+        f"{100 * m['class_acc']:6.1f} {m['mae']:5.2f} {m['bias']:+6.2f} {m['std']:5.2f} {m['n_det']:>5} {ms:7.0f}"
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", default="101,202,303,404")
+    ap.add_argument("--clusters", type=int, default=6)
+    ap.add_argument("--days", type=int, default=2)
+    ap.add_argument("--compare", action="store_true", help="also run the HEAD version, side by side")
+    ap.add_argument("--limit", type=int, default=None, help="at most this many captures per seed")
+    ap.add_argument("--dump", default=None, help="write the joined match frame (CSV) here")
+    args = ap.parse_args(argv)
+    seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
+    if FORBIDDEN & set(seeds):
+        ap.error("seeds 52021 and 9000-9101 are held out; use development seeds")
+
+    from smallcrop_pipelines.fruitlets import classical
+
+    versions = {"new": classical.segment_fruitlets}
+    if args.compare:
+        versions["main"] = head_module().segment_fruitlets
+    all_sizes = {k: [] for k in versions}
+    all_truth, all_times = [], {k: [] for k in versions}
+    joined_all = []
+    baseline = None
+    print(HEADER)
+    for seed in seeds:
+        folder, records = prepare(seed, args.clusters, args.days)
+        records = records[: args.limit] if args.limit else records
+        truth, _ = load_truth(folder / "truth")
+        keep = {(r["day"], r["capture"]) for r in records}
+        truth = truth[[(str(d), c) in keep for d, c in zip(truth["day"], truth["capture"], strict=True)]]
+        truth = truth.assign(capture=truth["capture"].map(lambda c, s=seed: f"{s}_{c}"))
+        all_truth.append(truth)
+        baseline = records[0]["rig"].baseline_m
+        for name, fn in versions.items():
+            sizes, times = run(fn, records)
+            sizes = sizes.assign(capture=sizes["capture"].map(lambda c, s=seed: f"{s}_{c}"))
+            m, joined = score(sizes, truth, baseline)
+            if name == "new":
+                joined_all.append(joined.assign(seed=seed))
+            all_sizes[name].append(sizes)
+            all_times[name] += times
+            print(line(name, seed, len(records), m, 1000 * float(np.mean(times))), flush=True)
+    truth = pd.concat(all_truth, ignore_index=True)
+    print("-" * len(HEADER))
+    means = {}
+    for name in versions:
+        m, _ = score(pd.concat(all_sizes[name], ignore_index=True), truth, baseline)
+        means[name] = float(np.mean(all_times[name]))
+        print(line(name, "all", len(all_times[name]), m, 1000 * means[name]))
+    if args.compare:
+        print(
+            f"speed: new {1000 * means['new']:.0f} ms vs main {1000 * means['main']:.0f} ms per capture "
+            f"-> {means['main'] / means['new']:.1f}x faster"
+        )
+    if args.dump:
+        pd.concat(joined_all, ignore_index=True).to_csv(args.dump, index=False)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

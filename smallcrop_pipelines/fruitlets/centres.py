@@ -1,0 +1,78 @@
+"""A fruitlet's 3-D centre for association: the median 3-D point of its mask's valid disparities.
+
+Association compares where a fruit is on different days, in the cluster tag's frame. The centre
+used for that is the per-axis median of the back-projected mask pixels that have a valid
+disparity: unlike the sizing depth (the largest disparity in a window at the ellipse centre,
+the fruit's near surface; :mod:`~smallcrop_pipelines.fruitlets.sizing`) it does not jump with
+one bright pixel or with how much of the fruit the window covers, so the same fruit lands at
+nearly the same point every day. Occluders in front of the fruit do not count: only the
+detection's own mask pixels do.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from smallcrop_pipelines.capture.rig import StereoRig
+from smallcrop_pipelines.fruitlets.detections import FruitletDetection
+
+#: Fewest valid mask disparities that give a centre (fewer: NaN).
+MIN_CENTRE_POINTS = 5
+
+
+def fruit_centre_camera(
+    det: FruitletDetection, disparity: np.ndarray, rig: StereoRig, *, min_points: int = MIN_CENTRE_POINTS
+) -> np.ndarray:
+    """(3,) float64 camera-frame centre of a detection in metres (OpenCV axes of the rectified left
+    camera): the per-axis median of the 3-D points of its mask pixels with a valid disparity.
+
+    Args:
+        det: the detection (mask pixels in the full image's coordinates via its ``origin``).
+        disparity: (H, W) float disparity px of the capture (NaN invalid), in the rig's pixels.
+        rig: the rectified rig.
+        min_points: fewest valid pixels (finite disparity in front of infinity) for a centre.
+
+    Returns:
+        The centre, or all-NaN when fewer than ``min_points`` mask pixels have a valid disparity.
+    """
+    h, w = disparity.shape
+    ox, oy = (int(v) for v in det.origin)
+    mh, mw = det.mask.shape
+    x0, y0, x1, y1 = max(ox, 0), max(oy, 0), min(ox + mw, w), min(oy + mh, h)
+    out = np.full(3, np.nan)
+    if x1 <= x0 or y1 <= y0:
+        return out
+    mask = det.mask[y0 - oy : y1 - oy, x0 - ox : x1 - ox]
+    d = disparity[y0:y1, x0:x1].astype(np.float64) + rig.doffs_px
+    ys, xs = np.nonzero(mask & np.isfinite(d) & (d > 0))
+    if xs.size < max(1, min_points):
+        return out
+    z = rig.fx * rig.baseline_m / d[ys, xs]
+    x = (xs + x0 - rig.cx) * z / rig.fx
+    y = (ys + y0 - rig.cy) * z / rig.fy
+    return np.array([np.median(x), np.median(y), np.median(z)])
+
+
+def camera_to_tag(points_camera: np.ndarray, T_camera_tag: np.ndarray | None) -> np.ndarray:
+    """(N, 3) camera-frame points in the tag frame (all NaN when the pose is unknown)."""
+    pts = np.asarray(points_camera, dtype=np.float64).reshape(-1, 3)
+    if T_camera_tag is None:
+        return np.full_like(pts, np.nan)
+    R, t = T_camera_tag[:3, :3], T_camera_tag[:3, 3]
+    return (pts - t) @ R
+
+
+def fruit_centres_tag(
+    detections: Sequence[FruitletDetection],
+    disparity: np.ndarray,
+    rig: StereoRig,
+    T_camera_tag: np.ndarray | None,
+) -> np.ndarray:
+    """(N, 3) :func:`fruit_centre_camera` of every detection in the tag frame (NaN rows: no centre
+    or no tag pose)."""
+    if T_camera_tag is None or not detections:
+        return np.full((len(detections), 3), np.nan)
+    cam = np.array([fruit_centre_camera(d, disparity, rig) for d in detections]).reshape(-1, 3)
+    return camera_to_tag(cam, T_camera_tag)
