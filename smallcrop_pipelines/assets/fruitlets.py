@@ -107,8 +107,10 @@ def _cluster_tags(context: dg.AssetExecutionContext, arrays: ArrayStoreResource,
 def _overlay(image: np.ndarray, detections: list[FruitletDetection], tag: TagDetection | None) -> np.ndarray:
     out = image.copy()
     for det in detections:
-        m = det.full_mask(image.shape[:2]).astype(np.uint8)
-        contours, _ = cv2.findContours(m, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        ox, oy = (int(v) for v in det.origin)
+        contours, _ = cv2.findContours(
+            det.mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE, offset=(ox, oy)
+        )
         colour = (255, 220, 0) if det.in_cluster else (0, 200, 255)
         cv2.drawContours(out, contours, -1, colour, 2)
     if tag is not None:

@@ -28,13 +28,15 @@ simulator, flash captures). Steps, with every scale derived from the rig and the
    (``stray_px``/``stray_fraction``: inside, an occluder of the fruit's own depth; outside,
    something of its colour beyond it, a touching fruit or a stem); the candidate is kept when
    its diameter is physical, the ellipse is round enough (``min_axis_ratio``), its boundary is
-   sharp and consistent (these make the score), SGBM matched at least ``min_valid_disparity``
-   of its inner mask (a lit fruit's skin is matched; the shadow between fruit is not), and its
-   **depth bump** is a sphere's: the disparity of its centre over its rim (:func:`_depth_bump`)
-   is ``min_bump_ratio``..``max_bump_ratio`` of what a sphere of its diameter at its depth
-   gives (leaves and texture blobs are flat). A detection whose sphere's centre lies inside a
-   better one's sphere, or holds its centre, is dropped (:func:`_drop_nested`: a blush patch of
-   a fruit, a blob over two fruit).
+   sharp and consistent (these make the score: at least ``min_score``, or ``min_score_sphere``
+   for an outline whose depth bump below is a sphere's, ``sphere_bump_min``..``sphere_bump_max``;
+   such weak detections come after all others and cannot pick the cluster), SGBM matched at
+   least ``min_valid_disparity`` of its inner mask (a lit fruit's skin is matched; the shadow
+   between fruit is not), and its **depth bump** is a sphere's: the disparity of its centre
+   over its rim (:func:`_depth_bump`) is ``min_bump_ratio``..``max_bump_ratio`` of what a
+   sphere of its diameter at its depth gives (leaves and texture blobs are flat). A detection
+   whose sphere's centre lies inside a better one's sphere, or holds its centre, is dropped
+   (:func:`_drop_nested`: a blush patch of a fruit, a blob over two fruit).
 5. **Cluster class.** Detections are grouped in 3-D by single linkage (``cluster_link_m``); the
    group holding the detection nearest the tag, among those with a disparity of their own, is
    the tagged cluster (``in_cluster``; a detection without one was only put at the tag's depth,
@@ -43,10 +45,11 @@ simulator, flash captures). Steps, with every scale derived from the rig and the
 
 Measured with ``benchmarks/detection.py --compare`` on the development seasons (seeds 101, 202,
 303, 404; 6 clusters × days 1 and 8; 48 captures, 179 target fruit) against the committed
-version in the same run: target recall 92.7 % (90.5 %), in-cluster precision 89.6 % (76.4 %),
-precision 84.0 % (67.2 %), class accuracy 84.4 % (80.9 %), size MAE 0.37 mm (0.39), size-error
-std 0.40 mm (0.45), 0.34 s per capture (1.03 s) on a loaded 2-core machine. On seeds 505, 606,
-707, 808: target recall 95.9 % (95.2 %), in-cluster precision 89.7 % (73.0 %).
+version in the same run: target recall 94.4 % (92.7 %), in-cluster precision 89.9 % (89.7 %),
+precision 82.5 % (83.7 %), class accuracy 85.2 % (85.0 %), size MAE 0.37 mm (0.36), size-error
+std 0.41 mm (0.40), 0.31 s per capture (0.32 s) on a loaded 2-core machine. On seeds 505, 606:
+target recall 98.7 % (97.5 %), in-cluster precision 86.4 % (86.2 %); 707, 808: unchanged (94.1 %,
+95.1 %).
 
 The visible mask is the polygon through all boundary points; the sizing stage fits its
 ellipse on the unoccluded part only (:attr:`ClassicalFruit.fit_points`).
@@ -112,8 +115,18 @@ class ClassicalParams:
     #: Boundary roughness (RMS distance of the unoccluded boundary to its ellipse, relative to the
     #: ellipse's radius) at which the score falls by 1/e: fruit outlines are smooth ellipses.
     rms_scale: float = 0.07
-    #: Detections with a lower score are dropped.
+    #: Detections with a lower score are dropped (but see :attr:`min_score_sphere`).
     min_score: float = 0.35
+    #: Detections scoring ``min_score_sphere``..:attr:`min_score` (a fully visible fruit on a leaf
+    #: of nearly its colour: an edge step of ~4 units on half its rays scores ~0.33) are kept when
+    #: their depth bump is a sphere's, :attr:`sphere_bump_min`..:attr:`sphere_bump_max` of the
+    #: expected one (the middle half of the detected fruit's ratios, 0.88–1.25, on seeds 101–606;
+    #: leaves and texture blobs rarely land there). They are placed after every other detection
+    #: and cannot pick the tagged cluster. (Seeds 101–606: 0.2 adds false positives, 0.3 loses
+    #: a fruit; 0.75..1.33 gives the same fruit and one false positive more.)
+    min_score_sphere: float = 0.25
+    sphere_bump_min: float = 0.8
+    sphere_bump_max: float = 1.25
     #: A fruit's centre must stand out of its rim in disparity by at least this share of what a
     #: sphere of its size at its depth gives (:func:`_depth_bump`), less :attr:`bump_noise_px`:
     #: leaves and texture blobs are flat. (Measured on development seasons: fruit 0.5–1.5 of the
@@ -612,12 +625,14 @@ def segment_fruitlets(
             * math.exp(-((rms / p.rms_scale) ** 2))
             * (1 - math.exp(-float(np.median(strength[free])) / (2 * p.min_edge_step)))
         )
-        if score < p.min_score:
+        if score < min(p.min_score, p.min_score_sphere):
             continue
         scored.append((score, j, boundary, free, e, minor, fruit_d))
 
     # masks, strongest blob first (ordering by score instead takes the tighter outline inside a
-    # fruit's darkened limb more often: sizes 0.1 mm smaller on average, same recall)
+    # fruit's darkened limb more often: sizes 0.1 mm smaller on average, same recall); the weak
+    # ones (below min_score, kept on a sphere's bump only) after all others, so they take nothing
+    scored.sort(key=lambda s: s[0] < p.min_score)
     for score, j, boundary, free, e, minor, fruit_d in scored:
         x, y = cands[j, 0], cands[j, 1]
         if taken[int(round(y)), int(round(x))]:
@@ -652,6 +667,10 @@ def segment_fruitlets(
             <= p.max_bump_ratio * bump_exp + 8 * p.bump_noise_px
         ):
             continue  # flat (leaf, texture) or something in front of its centre: not a fruit
+        if score < p.min_score and not (
+            np.isfinite(bump) and p.sphere_bump_min * bump_exp <= bump <= p.sphere_bump_max * bump_exp
+        ):
+            continue  # a weak outline needs a sphere's depth bump
         taken[box] |= mask
         det = FruitletDetection(crop, origin, score, False, fit_points=boundary[free].copy())
         fruits.append(
@@ -716,7 +735,11 @@ def _classify_clusters(
     # group is the tag's (nor be in it)
     placed = np.array([math.isfinite(f.disparity_px) for f in fruits])
     dist = np.linalg.norm(pts - tag_pt, axis=1)
-    if placed.any():
+    # nor can a weak detection (kept on its depth bump only, below min_score)
+    pick = placed & (np.array([f.detection.score for f in fruits]) >= p.min_score)
+    if pick.any():
+        dist = np.where(pick, dist, np.inf)
+    elif placed.any():
         dist = np.where(placed, dist, np.inf)
     nearest = int(np.argmin(dist))
     member = (groups == groups[nearest]) & (placed | ~placed.any())

@@ -41,6 +41,8 @@ since that process cannot be asked. Readers never look at ``~tmp~`` groups.
 
 Reads are snapshot-consistent: a reader notes the write token of the version it opens and
 checks it again after reading; if the version was replaced or removed meanwhile it reads again.
+A process keeps the arrays it recently wrote or read, by write token (``SMALLCROP_ARRAY_CACHE_MB``,
+default 512): reading a version it has seen costs the group's metadata, not its chunks.
 
 Concurrency: different partitions may be written by any number of processes at once. On a
 local filesystem two writes of the *same* partition may race too: neither removes the other's
@@ -89,6 +91,52 @@ STALE_AFTER_S = 3600.0
 """A leftover older than this is cleaned even if its writer's process cannot be checked."""
 
 _READ_ATTEMPTS = 5
+
+ARRAY_CACHE_BYTES = int(float(os.environ.get("SMALLCROP_ARRAY_CACHE_MB", "512")) * (1 << 20))
+"""Bytes of recently written or read arrays this process keeps (``SMALLCROP_ARRAY_CACHE_MB``; 0: none)."""
+
+
+class _ArrayCache:
+    """Arrays of this process's recent writes and reads, by (store, asset, write token, array name).
+
+    A write token names one version of a group for ever, and every read still opens the group and
+    compares its token, so a cached array is only ever returned for the very version it was
+    written or read as: nothing can go stale. Callers get copies (they may write into them).
+    A batch of captures writes an asset for every capture and the next asset reads them back,
+    so keeping them here saves decompressing them again (least recently used go first).
+    """
+
+    def __init__(self, max_bytes: int) -> None:
+        from collections import OrderedDict
+
+        self.max_bytes = max_bytes
+        self._items: OrderedDict[tuple[str, str, str, str], np.ndarray] = OrderedDict()
+        self._bytes = 0
+        self._lock = threading.Lock()
+
+    def get(self, key: tuple[str, str, str, str]) -> np.ndarray | None:
+        with self._lock:
+            array = self._items.get(key)
+            if array is None:
+                return None
+            self._items.move_to_end(key)
+        return array.copy()
+
+    def put(self, key: tuple[str, str, str, str], array: np.ndarray) -> None:
+        if array.nbytes > self.max_bytes:
+            return
+        kept = array.copy()
+        with self._lock:
+            old = self._items.pop(key, None)
+            self._bytes -= old.nbytes if old is not None else 0
+            self._items[key] = kept
+            self._bytes += kept.nbytes
+            while self._bytes > self.max_bytes:
+                _key, dropped = self._items.popitem(last=False)
+                self._bytes -= dropped.nbytes
+
+
+_CACHE = _ArrayCache(ARRAY_CACHE_BYTES)
 
 
 class PartitionNotFoundError(LookupError):
@@ -424,6 +472,8 @@ class ArrayStore:
                         b.remove(old)
                 raise
         self._clean(asset, partition)
+        for array_name, array in arrays.items():
+            _CACHE.put((self.url, asset, token, array_name), array)
         return f"{self.url}/{asset}/{partition}"
 
     def _write_group(
@@ -520,7 +570,7 @@ class ArrayStore:
         Raises:
             PartitionNotFoundError: no whole version of the partition.
         """
-        attributes, _nothing = self._open(asset, partition, lambda group, names: None)
+        attributes, _nothing = self._open(asset, partition, lambda group, names, token: None)
         return attributes
 
     def read(self, asset: str, partition: str) -> dict[str, np.ndarray]:
@@ -530,8 +580,8 @@ class ArrayStore:
             PartitionNotFoundError: no whole version of the partition.
         """
 
-        def load(group: zarr.Group, names: list[str]) -> dict[str, np.ndarray]:
-            return {name: _load(group[name]) for name in names}
+        def load(group: zarr.Group, names: list[str], token: str | None) -> dict[str, np.ndarray]:
+            return {name: self._load_cached(group, asset, token, name) for name in names}
 
         _attrs, arrays = self._open(asset, partition, load)
         return arrays
@@ -545,10 +595,10 @@ class ArrayStore:
         """
         check_name(name, "name")
 
-        def load(group: zarr.Group, names: list[str]) -> np.ndarray:
+        def load(group: zarr.Group, names: list[str], token: str | None) -> np.ndarray:
             if name not in names:
                 raise KeyError(f"{self.url}/{asset}/{partition}: no array {name!r} (has {names})")
-            return _load(group[name])
+            return self._load_cached(group, asset, token, name)
 
         _attrs, array = self._open(asset, partition, load)
         return array
@@ -588,7 +638,7 @@ class ArrayStore:
                 token = meta.get("token")
                 # the writer's list, not a listing: no race with a removal, no LIST on object stores
                 names = meta["arrays"] if "arrays" in meta else sorted(group.array_keys())
-                result = load(group, names)
+                result = load(group, names, token)
             except (KeyError, FileNotFoundError, zarr.errors.BaseZarrError):
                 if token is not None and self._token_of(asset, name) == token:
                     raise  # the version we read is still there: a real error
@@ -598,6 +648,17 @@ class ArrayStore:
         raise RuntimeError(
             f"{self.url}/{asset}/{partition}: replaced {_READ_ATTEMPTS} times while being read; try again"
         )
+
+    def _load_cached(self, group: zarr.Group, asset: str, token: str | None, name: str) -> np.ndarray:
+        """``group[name]`` as numpy, from the process cache when this version was seen before."""
+        if token is None:
+            return _load(group[name])
+        key = (self.url, asset, token, name)
+        array = _CACHE.get(key)
+        if array is None:
+            array = _load(group[name])
+            _CACHE.put(key, array)
+        return array
 
     def _token_of(self, asset: str, name: str) -> str | None:
         """The write token of group ``<asset>/<name>`` now, or ``None`` if it is gone."""

@@ -202,3 +202,43 @@ def test_merged_coarse_and_remaining_rays_equal_one_full_trace():
     np.testing.assert_allclose(merged.boundary, full.boundary, atol=1e-4)
     np.testing.assert_array_equal(merged.step, full.step)
     np.testing.assert_array_equal(merged.fruit_d, full.fruit_d)
+
+
+def test_a_weak_outline_is_kept_on_a_spheres_depth_bump_only():
+    """Below ``min_score`` (here raised over any outline's score), a detection stays when its depth
+    bump is a sphere's; the same disc lying flat, or standing out twice a sphere's bump, does not."""
+    from smallcrop_pipelines.fruitlets.classical import ClassicalParams
+
+    diameter_m = 0.016
+    image, disparity, tag = _scene([((300, 170), diameter_m / 2)])
+    weak = ClassicalParams(min_score=1.01, min_score_sphere=0.25)
+    fruits = segment_fruitlets(image, disparity, RIG, tag, weak)
+    assert len(fruits) == 1 and fruits[0].detection.score < weak.min_score
+    assert 0.8 <= fruits[0].bump_px / fruits[0].bump_expected_px <= 1.25
+    off = ClassicalParams(min_score=1.01, min_score_sphere=1.01)  # the sphere rule disabled
+    assert segment_fruitlets(image, disparity, RIG, tag, off) == []
+    ys, xs = np.mgrid[: RIG.height, : RIG.width]
+    r_px = diameter_m / 2 * RIG.fx / Z_M
+    disc = (xs - 300) ** 2 + (ys - 170) ** 2 < r_px**2
+    rim = RIG.fx * RIG.baseline_m / Z_M
+    for gain in (0.0, 2.0):  # flat, or twice a sphere's relief
+        d = disparity.copy()
+        d[disc] = rim + gain * (disparity[disc] - rim)
+        found = segment_fruitlets(image, d, RIG, tag, weak)
+        assert all(min(f.ellipse[1]) < r_px for f in found)  # nothing of the disc's size (2 r_px)
+
+
+def test_a_weak_detection_does_not_pick_the_tagged_cluster():
+    """A detection kept below ``min_score`` (on its depth bump only) joins a cluster but cannot be
+    the one that picks the tag's: the cluster is chosen among the confident detections."""
+    from smallcrop_pipelines.fruitlets.classical import ClassicalParams, _classify_clusters
+
+    image, disparity, tag = _scene([])
+    d = RIG.fx * RIG.baseline_m / Z_M
+    cluster = [_fruit(300 + 30 * i, 170, 25, d) for i in range(3)]  # 1.9 cm from the tag
+    weak = _fruit(120, 170, 25, d, score=0.3)  # right beside the tag, a weak outline
+    out = _classify_clusters([*cluster, weak], disparity, RIG, tag, ClassicalParams())
+    assert [f.detection.in_cluster for f in out] == [True, True, True, False]
+    # with min_score at the weak one's score it is confident and picks its own group
+    out = _classify_clusters([*cluster, weak], disparity, RIG, tag, ClassicalParams(min_score=0.3))
+    assert [f.detection.in_cluster for f in out] == [False, False, False, True]

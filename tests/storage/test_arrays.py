@@ -372,6 +372,7 @@ def test_read_retries_when_partition_is_replaced_while_reading(store, monkeypatc
         return data
 
     monkeypatch.setattr(arrays_module, "_load", load_then_replace)
+    monkeypatch.setattr(arrays_module, "_CACHE", arrays_module._ArrayCache(0))  # read from the files
     assert_same(store.read(ASSET, PART), second)  # never the stale snapshot
     assert len(calls) == 2
 
@@ -560,3 +561,23 @@ def test_concurrent_writers_of_one_partition_never_expose_a_mix(tmp_path):
     assert len({float(v) for v in np.unique(final["a"])}) == 1
     store.write(ASSET, PART, {"a": np.zeros(1, np.float32)})  # no writer in flight any more
     assert listing(store) == [PART]
+
+
+def test_the_process_cache_returns_copies_of_the_version_read(tmp_path, monkeypatch):
+    store = ArrayStore(tmp_path / "s.zarr")
+    image = np.arange(24, dtype=np.uint8).reshape(2, 4, 3)
+    store.write("frames", "k", {"left": image})
+    loads = []
+    real_load = arrays_module._load
+    monkeypatch.setattr(arrays_module, "_load", lambda a: loads.append(1) or real_load(a))
+    got = store.read_array("frames", "k", "left")
+    assert loads == [] and np.array_equal(got, image)  # written by this process: no chunk read
+    got[:] = 0  # the caller's copy
+    assert np.array_equal(store.read("frames", "k")["left"], image)
+    # a new version has another token: its own arrays come back, never the old entry
+    store.write("frames", "k", {"left": image + 1})
+    assert np.array_equal(ArrayStore(tmp_path / "s.zarr").read_array("frames", "k", "left"), image + 1)
+    small = arrays_module._ArrayCache(100)
+    small.put(("u", "a", "t1", "x"), np.zeros(80, np.uint8))
+    small.put(("u", "a", "t2", "x"), np.zeros(80, np.uint8))  # over budget: the oldest goes
+    assert small.get(("u", "a", "t1", "x")) is None and small.get(("u", "a", "t2", "x")) is not None
