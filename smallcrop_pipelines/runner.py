@@ -181,9 +181,8 @@ def run_captures(
     release_stale_claims(instance, progress)
     defs = build_definitions(captures, out, env)
     job = defs.resolve_job_def(capture_job.name)
-    plan: CapturePlan = plan_capture_runs(
-        instance, captures, sections, STEREO_ONLY if section_assets is None else section_assets
-    )
+    plan_for = STEREO_ONLY if section_assets is None else section_assets
+    plan: CapturePlan = plan_capture_runs(instance, captures, sections, plan_for)
     summary = RunSummary(problems=[str(p) for p in plan.problems])
     for problem in plan.problems:
         progress(f"skipped (does not match the layout): {problem}")
@@ -195,7 +194,6 @@ def run_captures(
         progress(f"{len(plan.unchanged)} capture(s) unchanged since their last run: nothing to do for them")
     order = instance.get_dynamic_partitions(CAPTURES.name)
     batches = batch_runs(plan.runs, order, batch_size)
-    plan_for = STEREO_ONLY if section_assets is None else section_assets
 
     def execute(batch: PlannedBatch) -> dg.ExecuteInProcessResult:
         selection = list(dict.fromkeys([*batch.asset_keys, *extra_assets]))

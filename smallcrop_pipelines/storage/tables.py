@@ -226,10 +226,14 @@ class TableStore:
             return []
         if isinstance(self._backend, _DuckDBFile):
             return self._backend.replace_many(checked)
-        return [
-            self._backend.replace(t, r, k) if len(r) else 0 * self._backend.delete(t, k)
-            for t, r, k in checked
-        ]
+        inserted = []
+        for table, rows, key in checked:
+            if len(rows):
+                inserted.append(self._backend.replace(table, rows, key))
+            else:
+                self._backend.delete(table, key)
+                inserted.append(0)
+        return inserted
 
     def delete_partition(self, table: str, key: Mapping[str, object]) -> int:
         """Delete the rows of one partition (``key`` as in :meth:`replace_partition`).
@@ -383,7 +387,13 @@ class _DuckDBFile:
         with self._connect(read_only=False) as con:
             _run(con, "BEGIN TRANSACTION")
             try:
-                inserted = [_replace(con, t, r, k) if len(r) else 0 * _delete(con, t, k) for t, r, k in parts]
+                inserted = []
+                for table, rows, key in parts:
+                    if len(rows):
+                        inserted.append(_replace(con, table, rows, key))
+                    else:
+                        _delete(con, table, key)
+                        inserted.append(0)
                 _run(con, "COMMIT")
             except BaseException:
                 _run(con, "ROLLBACK")

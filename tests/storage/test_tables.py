@@ -81,6 +81,33 @@ def store(request):
 # ----------------------------------------------------------------------------- replace
 
 
+def test_replace_partitions_replaces_and_deletes_many_at_once(store):
+    store.replace_partition("fruitlet_sizes", sizes("c1", 3), {"capture": "c1"})
+    store.replace_partition("fruitlet_sizes", sizes("c3", 1), {"capture": "c3"})
+    inserted = store.replace_partitions(
+        [
+            ("fruitlet_sizes", sizes("c1", 2), {"capture": "c1"}),
+            ("fruitlet_sizes", sizes("c2", 4), {"capture": "c2"}),
+            ("fruitlet_sizes", sizes("c3", 0), {"capture": "c3"}),  # no rows: deleted
+        ]
+    )
+    assert inserted == [2, 4, 0]
+    assert store.read("fruitlet_sizes")["capture"].value_counts().to_dict() == {"c1": 2, "c2": 4}
+    assert store.replace_partitions([]) == []
+
+
+def test_replace_partitions_checks_every_part_before_writing_any(store):
+    store.replace_partition("fruitlet_sizes", sizes("c1", 3), {"capture": "c1"})
+    with pytest.raises(ValueError, match="key column"):
+        store.replace_partitions(
+            [
+                ("fruitlet_sizes", sizes("c1", 1), {"capture": "c1"}),
+                ("fruitlet_sizes", sizes("c2", 1), {"other": "c2"}),
+            ]
+        )
+    assert len(store.read("fruitlet_sizes")) == 3
+
+
 def test_replace_twice_never_duplicates(store):
     assert store.replace_partition("fruitlet_sizes", sizes("c1", 3), {"capture": "c1"}) == 3
     assert store.replace_partition("fruitlet_sizes", sizes("c1", 2, diameter_mm=11.0), {"capture": "c1"}) == 2
