@@ -92,6 +92,12 @@ def _parser() -> argparse.ArgumentParser:
             default=None,
             help="most captures per Dagster run (default: SMALLCROP_BATCH_SIZE or 16; 1: a run per capture)",
         )
+        p.add_argument(
+            "--workers",
+            type=int,
+            default=None,
+            help="processes running batches side by side (default: SMALLCROP_WORKERS or one per core, at most 2)",
+        )
     nbv = run_sub.add_parser("nbv")
     nbv.add_argument("--scene", required=True)
     nbv.add_argument("--out", required=True)
@@ -200,11 +206,15 @@ def _print_summary(summary, out: Path) -> int:
 
 
 def _batch(args: argparse.Namespace) -> dict[str, int]:
-    if args.batch_size is None:
-        return {}
-    if args.batch_size < 1:
-        raise CommandError(f"--batch-size must be >= 1 (got {args.batch_size})")
-    return {"batch_size": args.batch_size}
+    """``batch_size`` and ``workers`` of ``run stereo`` / ``run fruitlets`` (those given)."""
+    chosen = {}
+    for option, value in (("batch-size", args.batch_size), ("workers", args.workers)):
+        if value is None:
+            continue
+        if value < 1:
+            raise CommandError(f"--{option} must be >= 1 (got {value})")
+        chosen[option.replace("-", "_")] = value
+    return chosen
 
 
 def cmd_run_stereo(args: argparse.Namespace) -> int:

@@ -31,6 +31,7 @@ from smallcrop_pipelines.assets.captures import (
     plan_capture_runs,
     step_failure_reason,
 )
+from smallcrop_pipelines.storage.dagster_sqlite import storage_config
 
 log = logging.getLogger("smallcrop")
 
@@ -47,13 +48,32 @@ INSTANCE_YAML = {
 QUIET_RUN_CONFIG = {"loggers": {"console": {"config": {"log_level": "CRITICAL"}}}}
 
 
+#: Keys of ``dagster.yaml`` that choose the instance's storage: when one is there, it is the user's.
+STORAGE_KEYS = ("storage", "run_storage", "event_log_storage", "schedule_storage")
+
+
 def instance_home(out: str | Path) -> Path:
-    """``OUT/.dagster``, created with this project's ``dagster.yaml`` when missing."""
+    """``OUT/.dagster``, created with this project's ``dagster.yaml`` when missing.
+
+    The instance stores its runs and events with :class:`~smallcrop_pipelines.storage.dagster_sqlite.
+    SmallcropSqliteStorage` (Dagster's SQLite files, pooled connections) at ``OUT/.dagster``; the
+    entry names the folder's absolute path, so it is rewritten when ``OUT`` has moved. A storage
+    of the user's own in the file (``storage: sqlite: ...``, Postgres, ...) is left alone, and so
+    is everything else in it.
+    """
     home = Path(out).resolve() / INSTANCE_DIR
     home.mkdir(parents=True, exist_ok=True)
-    config = home / "dagster.yaml"
-    if not config.is_file():
-        config.write_text(yaml.safe_dump(INSTANCE_YAML, sort_keys=False), encoding="utf-8")
+    path = home / "dagster.yaml"
+    current = (yaml.safe_load(path.read_text(encoding="utf-8")) or {}) if path.is_file() else None
+    config = dict(INSTANCE_YAML) if current is None else dict(current)
+    ours = storage_config(str(home))
+    storage = config.get("storage")
+    if not any(key in config for key in STORAGE_KEYS) or (
+        isinstance(storage, dict) and storage.get("custom", {}).get("module") == ours["custom"]["module"]
+    ):
+        config["storage"] = ours
+    if config != current:
+        path.write_text(yaml.safe_dump(config, sort_keys=False), encoding="utf-8")
     return home
 
 
@@ -146,6 +166,45 @@ def failure_reason(result: dg.ExecuteInProcessResult) -> str:
     return step_failure_reason(result.all_events)
 
 
+#: Worker processes of a command-line run (``SMALLCROP_WORKERS``; default: one per CPU core, at
+#: most 2): batches of captures run side by side, each a Dagster run of its own. One process runs
+#: one step at a time and most steps use one core (OpenCV's SGBM and the Zarr codecs use more only
+#: in parts), so a second process keeps the second core of a laptop busy.
+DEFAULT_WORKERS = int(os.environ.get("SMALLCROP_WORKERS", "0")) or min(2, os.cpu_count() or 1)
+
+
+@dataclass(frozen=True)
+class BatchOutcome:
+    """What one batch run gave (picklable: it comes back from a worker process)."""
+
+    run_id: str
+    success: bool
+    reason: str
+
+
+def execute_batch(
+    job: dg.JobDefinition,
+    instance: dg.DagsterInstance,
+    batch: PlannedBatch,
+    extra_assets: Iterable[dg.AssetKey],
+) -> BatchOutcome:
+    selection = list(dict.fromkeys([*batch.asset_keys, *extra_assets]))
+    result = job.execute_in_process(
+        instance=instance,
+        partition_key=batch.partition_key,
+        asset_selection=selection,
+        raise_on_error=False,
+        run_config=QUIET_RUN_CONFIG,
+        tags={
+            "smallcrop/capture": batch.describe(),
+            **batch.tags,
+            PID_TAG: str(os.getpid()),
+            HOST_TAG: socket.gethostname(),
+        },
+    )
+    return BatchOutcome(result.run_id, result.success, "" if result.success else failure_reason(result))
+
+
 def run_captures(
     captures: str | Path,
     out: str | Path,
@@ -155,6 +214,7 @@ def run_captures(
     extra_assets: Iterable[dg.AssetKey] = (),
     section_assets: dict[str, tuple[dg.AssetKey, ...]] | None = None,
     batch_size: int = DEFAULT_BATCH_SIZE,
+    workers: int = DEFAULT_WORKERS,
     progress: Callable[[str], None] = print,
 ) -> RunSummary:
     """Register the captures under ``captures`` and materialise their new or changed assets.
@@ -169,11 +229,15 @@ def run_captures(
             stereo chain only; see :func:`~smallcrop_pipelines.assets.captures.plan_capture_runs`).
         batch_size: most captures per Dagster run (consecutive captures needing the same assets
             share a run; a batch in which a capture fails is re-run capture by capture).
+        workers: processes running batches side by side (1: all in this process). With more
+            than one, batches are made small enough that every worker gets one.
         progress: where one-line progress messages go.
     """
     from smallcrop_pipelines.assets.captures import STEREO_ONLY
     from smallcrop_pipelines.definitions import build_definitions, capture_job
 
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1 (got {workers})")
     captures, out = Path(captures).resolve(), Path(out).resolve()
     out.mkdir(parents=True, exist_ok=True)
     remember_settings(out, captures=str(captures), env=env)
@@ -181,6 +245,7 @@ def run_captures(
     release_stale_claims(instance, progress)
     defs = build_definitions(captures, out, env)
     job = defs.resolve_job_def(capture_job.name)
+    extra = tuple(extra_assets)
     plan_for = STEREO_ONLY if section_assets is None else section_assets
     plan: CapturePlan = plan_capture_runs(instance, captures, sections, plan_for)
     summary = RunSummary(problems=[str(p) for p in plan.problems])
@@ -193,52 +258,37 @@ def run_captures(
     if plan.unchanged:
         progress(f"{len(plan.unchanged)} capture(s) unchanged since their last run: nothing to do for them")
     order = instance.get_dynamic_partitions(CAPTURES.name)
-    batches = batch_runs(plan.runs, order, batch_size)
-
-    def execute(batch: PlannedBatch) -> dg.ExecuteInProcessResult:
-        selection = list(dict.fromkeys([*batch.asset_keys, *extra_assets]))
-        result = job.execute_in_process(
-            instance=instance,
-            partition_key=batch.partition_key,
-            asset_selection=selection,
-            raise_on_error=False,
-            run_config=QUIET_RUN_CONFIG,
-            tags={
-                "smallcrop/capture": batch.describe(),
-                **batch.tags,
-                PID_TAG: str(os.getpid()),
-                HOST_TAG: socket.gethostname(),
-            },
-        )
-        summary.run_ids.append(result.run_id)
-        return result
+    workers = min(workers, len(plan.runs)) or 1
+    size = max(1, min(batch_size, -(-len(plan.runs) // workers)))
+    batches = batch_runs(plan.runs, order, size)
 
     def run_alone(run: PlannedRun) -> None:
-        result = execute(PlannedBatch((run,)))
-        if result.success:
+        outcome = execute_batch(job, instance, PlannedBatch((run,)), extra)
+        summary.run_ids.append(outcome.run_id)
+        if outcome.success:
             summary.succeeded.append(run.ref.relpath)
             return
-        reason = failure_reason(result)
-        summary.failed.append((run.ref.relpath, reason))
-        progress(f"    FAILED {run.ref.relpath}: {reason}")
-        record_failed_capture(out, run.ref, run.versions.images, reason)
+        summary.failed.append((run.ref.relpath, outcome.reason))
+        progress(f"    FAILED {run.ref.relpath}: {outcome.reason}")
+        record_failed_capture(out, run.ref, run.versions.images, outcome.reason)
 
-    for i, batch in enumerate(batches, 1):
+    def finished(i: int, batch: PlannedBatch, outcome: BatchOutcome) -> None:
+        summary.run_ids.append(outcome.run_id)
         progress(
             f"[{i}/{len(batches)}] {batch.describe()}: {', '.join(k.path[-1] for k in batch.asset_keys)}"
         )
-        if len(batch.runs) == 1:
-            run_alone(batch.runs[0])
-            continue
-        result = execute(batch)
-        if result.success:
+        if outcome.success:
             summary.succeeded.extend(run.ref.relpath for run in batch.runs)
-            continue
+            return
+        if len(batch.runs) == 1:
+            run = batch.runs[0]
+            summary.failed.append((run.ref.relpath, outcome.reason))
+            progress(f"    FAILED {run.ref.relpath}: {outcome.reason}")
+            record_failed_capture(out, run.ref, run.versions.images, outcome.reason)
+            return
         # the captures that did not fail are stored and materialised up to the failed step: plan
         # again what each still needs and run them one by one, so each failure is its own
-        progress(
-            f"    a capture of this batch failed ({failure_reason(result)}); running its captures one by one"
-        )
+        progress(f"    a capture of this batch failed ({outcome.reason}); running its captures one by one")
         keys = set(batch.keys)
         again = {
             r.ref.key: r
@@ -253,6 +303,29 @@ def run_captures(
                 run_alone(again[run.ref.key])
             else:
                 summary.succeeded.append(run.ref.relpath)
+
+    if workers == 1 or len(batches) == 1:
+        for i, batch in enumerate(batches, 1):
+            finished(i, batch, execute_batch(job, instance, batch, extra))
+        return summary
+    from smallcrop_pipelines.batch_worker import run_in_workers
+
+    progress(f"{len(batches)} batches on {workers} worker processes")
+    done = iter(range(1, len(batches) + 1))
+    left = run_in_workers(
+        captures,
+        out,
+        env,
+        batches,
+        extra,
+        workers,
+        lambda k, outcome: finished(next(done), batches[k], outcome),
+    )
+    for k in left:  # a worker died: run what it did not report here
+        progress(f"    a worker process stopped early; running {batches[k].describe()} in this process")
+        finished(next(done), batches[k], execute_batch(job, instance, batches[k], extra))
+    rank = {run.ref.relpath: i for i, run in enumerate(plan.runs)}
+    summary.succeeded.sort(key=lambda relpath: rank.get(relpath, len(rank)))  # plan order, not finish order
     return summary
 
 
@@ -274,10 +347,11 @@ def run_fruitlets(
     *,
     env: str = "local",
     batch_size: int = DEFAULT_BATCH_SIZE,
+    workers: int = DEFAULT_WORKERS,
     progress: Callable[[str], None] = print,
 ) -> tuple[RunSummary, dg.ExecuteInProcessResult]:
     """The fruitlet pipeline: every new or changed capture of ``fruitlets/`` (stereo, tags, masks,
-    sizes; in batches of up to ``batch_size`` captures per run), then one ``season`` run (tracks
+    sizes; in batches of up to ``batch_size`` captures per run, ``workers`` runs at a time), then one ``season`` run (tracks
     and growth tables over all captures).
 
     Returns:
@@ -293,6 +367,7 @@ def run_fruitlets(
         env=env,
         section_assets=SECTION_ASSETS,
         batch_size=batch_size,
+        workers=workers,
         progress=progress,
     )
     progress("season: fruitlet tracks and growth tables")

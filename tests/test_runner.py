@@ -1,10 +1,12 @@
 """Command-line runs recover from a run killed inside a pooled step."""
 
+import os
 import socket
 import subprocess
 import threading
 
 import dagster as dg
+import numpy as np
 from dagster._core.storage.dagster_run import DagsterRun, DagsterRunStatus
 
 from smallcrop_pipelines.runner import HOST_TAG, PID_TAG, open_instance, release_stale_claims, run_captures
@@ -59,3 +61,34 @@ def test_live_runs_keep_their_slots(tmp_path):
     assert [s.run_id for s in storage.get_concurrency_info("duckdb_writer").claimed_slots] == ["live-run"]
     assert instance.get_run_by_id("live-run").status == DagsterRunStatus.STARTED
     assert isinstance(instance, dg.DagsterInstance)
+
+
+def test_workers_run_batches_in_processes_of_their_own_with_the_same_results(capture_root, tmp_path):
+    from smallcrop_pipelines.capture.layout import discover_captures
+    from smallcrop_pipelines.storage.arrays import ArrayStore
+
+    one = run_captures(capture_root, tmp_path / "one", workers=1, progress=lambda m: None)
+    messages: list[str] = []
+    two = run_captures(capture_root, tmp_path / "two", workers=2, batch_size=1, progress=messages.append)
+    assert two.succeeded == one.succeeded and len(two.succeeded) == 3 and two.failed == []
+    assert "3 batches on 2 worker processes" in messages
+    pids = {run.tags[PID_TAG] for run in open_instance(tmp_path / "two").get_runs()}
+    assert len(pids) == 2 and str(os.getpid()) not in pids
+    for ref in discover_captures(capture_root)[0]:
+        disparity = [
+            ArrayStore(tmp_path / name / "smallcrop.zarr").read_array("disparities", ref.key, "disparity_px")
+            for name in ("one", "two")
+        ]
+        np.testing.assert_array_equal(*disparity)
+
+
+def test_batches_a_worker_did_not_report_run_in_the_main_process(capture_root, tmp_path, monkeypatch):
+    import smallcrop_pipelines.batch_worker as batch_worker
+
+    monkeypatch.setattr(batch_worker.sys, "executable", "/bin/true")  # "workers" that exit at once
+    messages: list[str] = []
+    summary = run_captures(capture_root, tmp_path / "out", workers=2, progress=messages.append)
+    assert len(summary.succeeded) == 3 and summary.failed == []
+    assert sum("a worker process stopped early" in m for m in messages) == 2
+    pids = {run.tags[PID_TAG] for run in open_instance(tmp_path / "out").get_runs()}
+    assert pids == {str(os.getpid())}

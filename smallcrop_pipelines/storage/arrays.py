@@ -68,6 +68,7 @@ import threading
 import time
 import uuid
 from collections.abc import Iterator, Mapping
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager, suppress
 from pathlib import Path
 from typing import Any
@@ -316,7 +317,7 @@ class _Backend:
         """Move the group ``src`` to ``dst`` (which must not exist)."""
         if self.local:
             os.rename(src, dst)
-            _fsync_dir(os.path.dirname(dst))
+            _fsync(os.path.dirname(dst))
             return
         files = sorted(self.fs.find(src))
         marker = f"{src}/{_MARKER}"
@@ -352,20 +353,36 @@ class _Backend:
 
     def sync(self, path: str) -> None:
         """Flush a freshly written group to stable storage (local only; object stores are durable
-        once a put returns)."""
+        once a put returns).
+
+        Every file, then every folder, is fsync'ed; the calls run side by side on a small thread
+        pool, so that the file system commits them together (one journal commit instead of one
+        per file: ~50 → ~5 ms for a stereo pair's ~20 files on the development machine)."""
         if not self.local:
             return
-        for folder, _dirs, files in os.walk(path):
-            for name in files:
-                fd = os.open(os.path.join(folder, name), os.O_RDONLY)
-                try:
-                    os.fsync(fd)
-                finally:
-                    os.close(fd)
-            _fsync_dir(folder)
+        files, folders = [], []
+        for folder, _dirs, names in os.walk(path):
+            files.extend(os.path.join(folder, name) for name in names)
+            folders.append(folder)
+        pool = _sync_pool()
+        for batch in (files, folders):
+            for _ in pool.map(_fsync, batch):
+                pass
 
 
-def _fsync_dir(path: str) -> None:
+_SYNC_POOL: ThreadPoolExecutor | None = None
+_SYNC_POOL_LOCK = threading.Lock()
+
+
+def _sync_pool() -> ThreadPoolExecutor:
+    global _SYNC_POOL
+    with _SYNC_POOL_LOCK:
+        if _SYNC_POOL is None:
+            _SYNC_POOL = ThreadPoolExecutor(max_workers=8, thread_name_prefix="smallcrop-fsync")
+        return _SYNC_POOL
+
+
+def _fsync(path: str) -> None:
     fd = os.open(path, os.O_RDONLY)
     try:
         os.fsync(fd)
