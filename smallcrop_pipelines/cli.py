@@ -96,7 +96,8 @@ def _parser() -> argparse.ArgumentParser:
             "--workers",
             type=int,
             default=None,
-            help="processes running batches side by side (default: SMALLCROP_WORKERS or one per core, at most 2)",
+            help="processes running batches side by side (default: SMALLCROP_WORKERS, else one per core, "
+            "at most 2, for runs of at least 16 captures per worker)",
         )
     nbv = run_sub.add_parser("nbv")
     nbv.add_argument("--scene", required=True)

@@ -166,11 +166,27 @@ def failure_reason(result: dg.ExecuteInProcessResult) -> str:
     return step_failure_reason(result.all_events)
 
 
-#: Worker processes of a command-line run (``SMALLCROP_WORKERS``; default: one per CPU core, at
-#: most 2): batches of captures run side by side, each a Dagster run of its own. One process runs
-#: one step at a time and most steps use one core (OpenCV's SGBM and the Zarr codecs use more only
-#: in parts), so a second process keeps the second core of a laptop busy.
-DEFAULT_WORKERS = int(os.environ.get("SMALLCROP_WORKERS", "0")) or min(2, os.cpu_count() or 1)
+#: Worker processes of a command-line run (``SMALLCROP_WORKERS``, ``--workers``): batches of
+#: captures run side by side, each a Dagster run of its own. One process runs one step at a time
+#: and most steps use one core, so a second process keeps the second core of a laptop busy.
+#: Without a choice: one per CPU core, at most :data:`MAX_AUTO_WORKERS`, and only for runs of at
+#: least :data:`MIN_CAPTURES_PER_WORKER` captures per worker — a worker takes ~5 s to start
+#: (imports, definitions, instance), the work of about 4 captures.
+MAX_AUTO_WORKERS = 2
+MIN_CAPTURES_PER_WORKER = 16
+
+
+def choose_workers(requested: int | None, n_captures: int) -> int:
+    """How many processes run ``n_captures`` planned captures (``requested``: the caller's choice,
+    else ``SMALLCROP_WORKERS``, else automatic; see :data:`MAX_AUTO_WORKERS`)."""
+    if requested is None and os.environ.get("SMALLCROP_WORKERS"):
+        requested = int(os.environ["SMALLCROP_WORKERS"])
+    if requested is not None:
+        if requested < 1:
+            raise ValueError(f"workers must be >= 1 (got {requested})")
+        return max(1, min(requested, n_captures))
+    auto = min(MAX_AUTO_WORKERS, os.cpu_count() or 1)
+    return max(1, min(auto, n_captures // MIN_CAPTURES_PER_WORKER))
 
 
 @dataclass(frozen=True)
@@ -214,7 +230,7 @@ def run_captures(
     extra_assets: Iterable[dg.AssetKey] = (),
     section_assets: dict[str, tuple[dg.AssetKey, ...]] | None = None,
     batch_size: int = DEFAULT_BATCH_SIZE,
-    workers: int = DEFAULT_WORKERS,
+    workers: int | None = None,
     progress: Callable[[str], None] = print,
 ) -> RunSummary:
     """Register the captures under ``captures`` and materialise their new or changed assets.
@@ -229,15 +245,14 @@ def run_captures(
             stereo chain only; see :func:`~smallcrop_pipelines.assets.captures.plan_capture_runs`).
         batch_size: most captures per Dagster run (consecutive captures needing the same assets
             share a run; a batch in which a capture fails is re-run capture by capture).
-        workers: processes running batches side by side (1: all in this process). With more
+        workers: processes running batches side by side (1: all in this process; ``None``: see
+            :func:`choose_workers`). With more
             than one, batches are made small enough that every worker gets one.
         progress: where one-line progress messages go.
     """
     from smallcrop_pipelines.assets.captures import STEREO_ONLY
     from smallcrop_pipelines.definitions import build_definitions, capture_job
 
-    if workers < 1:
-        raise ValueError(f"workers must be >= 1 (got {workers})")
     captures, out = Path(captures).resolve(), Path(out).resolve()
     out.mkdir(parents=True, exist_ok=True)
     remember_settings(out, captures=str(captures), env=env)
@@ -258,7 +273,7 @@ def run_captures(
     if plan.unchanged:
         progress(f"{len(plan.unchanged)} capture(s) unchanged since their last run: nothing to do for them")
     order = instance.get_dynamic_partitions(CAPTURES.name)
-    workers = min(workers, len(plan.runs)) or 1
+    workers = choose_workers(workers, len(plan.runs))
     size = max(1, min(batch_size, -(-len(plan.runs) // workers)))
     batches = batch_runs(plan.runs, order, size)
 
@@ -347,7 +362,7 @@ def run_fruitlets(
     *,
     env: str = "local",
     batch_size: int = DEFAULT_BATCH_SIZE,
-    workers: int = DEFAULT_WORKERS,
+    workers: int | None = None,
     progress: Callable[[str], None] = print,
 ) -> tuple[RunSummary, dg.ExecuteInProcessResult]:
     """The fruitlet pipeline: every new or changed capture of ``fruitlets/`` (stereo, tags, masks,

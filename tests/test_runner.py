@@ -7,6 +7,7 @@ import threading
 
 import dagster as dg
 import numpy as np
+import pytest
 from dagster._core.storage.dagster_run import DagsterRun, DagsterRunStatus
 
 from smallcrop_pipelines.runner import HOST_TAG, PID_TAG, open_instance, release_stale_claims, run_captures
@@ -92,3 +93,20 @@ def test_batches_a_worker_did_not_report_run_in_the_main_process(capture_root, t
     assert sum("a worker process stopped early" in m for m in messages) == 2
     pids = {run.tags[PID_TAG] for run in open_instance(tmp_path / "out").get_runs()}
     assert pids == {str(os.getpid())}
+
+
+def test_worker_count_follows_the_request_or_the_run_size(monkeypatch):
+    from smallcrop_pipelines.runner import MIN_CAPTURES_PER_WORKER, choose_workers
+
+    monkeypatch.delenv("SMALLCROP_WORKERS", raising=False)
+    monkeypatch.setattr(os, "cpu_count", lambda: 8)
+    assert choose_workers(None, MIN_CAPTURES_PER_WORKER * 2 - 1) == 1  # too few to pay two starts
+    assert choose_workers(None, MIN_CAPTURES_PER_WORKER * 2) == 2
+    assert choose_workers(None, 10_000) == 2  # at most 2 unless asked
+    assert choose_workers(4, 10_000) == 4 and choose_workers(4, 3) == 3 and choose_workers(3, 0) == 1
+    monkeypatch.setattr(os, "cpu_count", lambda: 1)
+    assert choose_workers(None, 10_000) == 1
+    monkeypatch.setenv("SMALLCROP_WORKERS", "3")
+    assert choose_workers(None, 10) == 3
+    with pytest.raises(ValueError, match="workers"):
+        choose_workers(0, 10)
