@@ -99,3 +99,25 @@ def test_run_log_watchers_see_events_written_through_open_connections(tmp_path):
         watcher.event_log_storage.end_watch(run_id, callback)
         watcher.dispose()
         writer.dispose()
+
+
+def test_an_instance_made_with_dagsters_own_storage_keeps_its_history(tmp_path):
+    # an OUT written before this storage existed (dagster.yaml without a storage entry): the
+    # runner adds the entry, and the runs and materialisations already there stay readable
+    from smallcrop_pipelines.runner import INSTANCE_DIR, INSTANCE_YAML
+
+    home = tmp_path / "out" / INSTANCE_DIR
+    home.mkdir(parents=True)
+    (home / "dagster.yaml").write_text(yaml.safe_dump(INSTANCE_YAML))
+    old = dg.DagsterInstance.from_config(str(home))
+    assert not isinstance(old.event_log_storage, PooledSqliteEventLogStorage)
+    dg.materialize([numbered], instance=old, partition_key="c1")
+    old.dispose()
+    new = open_instance(tmp_path / "out")
+    assert isinstance(new.event_log_storage, PooledSqliteEventLogStorage)
+    assert len(new.get_runs()) == 1
+    records = new.fetch_materializations(dg.AssetKey("numbered"), limit=10).records
+    assert [r.partition_key for r in records] == ["c1"]
+    dg.materialize([numbered], instance=new, partition_key="c2")
+    assert len(new.fetch_materializations(dg.AssetKey("numbered"), limit=10).records) == 2
+    new.dispose()
