@@ -12,7 +12,8 @@ captures of one tag on different days is matched by
 * ``gnn`` — the shipped weights (``assets/association/association_gnn.pt``),
 * the ablations of thesis Fig. 5.15 right, when their weights are in ``--ablations``
   (``simple_positional.pt``, ``no_tag.pt``, ``no_score.pt``, ``no_augmentation.pt``, and
-  ``no_centre.pt`` for this project's one addition to the thesis's node features; made with
+  ``no_centre.pt`` and ``no_prior.pt`` for this project's two additions to the thesis: the
+  centre encoder of the node features and the pairwise centre prior of the scores; made with
   ``--train-ablations [--training-cache DIR]``, which runs the ``association_model`` asset with
   the shipped weights' configuration and one switch changed),
 * ``hungarian`` — the baseline (tag-frame centres, 8 mm gate),
@@ -51,6 +52,7 @@ ABLATIONS = {
     "no_score": ("no score feature", {"use_score": False}),
     "no_augmentation": ("no augmentation", {"augment": False}),
     "no_centre": ("no centre encoder (the thesis's local features only)", {"centre_encoder": False}),
+    "no_prior": ("no pairwise centre prior", {"centre_prior": False}),
 }
 SETTINGS = {"default": 9000, "hard": 9100}
 #: Pair rules of the gnn: (the matcher's rule, centre gate in m; 0: none).

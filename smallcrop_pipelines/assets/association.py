@@ -50,11 +50,12 @@ class AssociationTrainingConfig(dg.Config):
         description="Disparity of the simulated captures: 'sgbm' (the pipeline's default backend) or 'depth' (+ noise).",
     )
     detector_faults: str = Field(
-        default="realistic",
+        default="mixed",
         description=(
             "Faults added to the truth masks (smallcrop_pipelines.association.dataset.NOISE_MODELS): "
-            "'light' (misses, ±1 px masks, 3 % wrong classes) or 'realistic' (also false positives, "
-            "split and coarse masks, part of the cluster classified out of it, lower scores)."
+            "'light' (misses, ±1 px masks, 3 % wrong classes), 'realistic' (also false positives, "
+            "split and coarse masks, part of the cluster classified out of it, lower scores) or 'mixed' "
+            "(light or realistic, chosen per capture, seeded)."
         ),
     )
     level_cycle: list[str] = Field(
@@ -74,7 +75,14 @@ class AssociationTrainingConfig(dg.Config):
         default=True,
         description="Also encode each node's tag-frame 3-D centre (False: the thesis's local features only).",
     )
-    steps: int = Field(default=2000, description="Optimisation steps.")
+    centre_prior: bool = Field(
+        default=True,
+        description=(
+            "Add the pairwise geometric prior b + softplus(a)·exp(-softplus(w)·||c_i - c_j||²) of the tag-frame "
+            "centres to the score matrix (not in the thesis; False: the score matrix of eq. 5.8 alone)."
+        ),
+    )
+    steps: int = Field(default=4000, description="Optimisation steps.")
     batch_size: int = Field(default=16, description="Pairs per step.")
     lr: float = Field(default=2e-3, description="Peak learning rate (AdamW, cosine decay).")
     augment: bool = Field(default=True, description="False: ablation 'no augmentation'.")
@@ -208,6 +216,7 @@ def association_model(
         use_tag_flag=config.use_tag_flag,
         simple_positional=config.simple_positional,
         centre_encoder=config.centre_encoder,
+        centre_prior=config.centre_prior,
     )
     tcfg = TrainConfig(
         steps=config.steps,

@@ -7,7 +7,7 @@ detection (its fruit id and whether it belongs to the target cluster):
 
 * detections are the truth instance masks of the visible fruitlets with the faults of a real
   detector (:class:`DetectionNoise`: small fruit missed, masks a pixel too big or small, a few
-  cluster / non-cluster labels wrong, scores spread);
+  cluster / non-cluster labels wrong, scores spread; or one model per capture, :class:`NoiseMix`);
 * the disparity is what the pipeline computes: the project's SGBM on the rendered stereo pair
   (:func:`sgbm_disparity_of`; or, with ``disparity="depth"``, the rendered depth through
   :func:`~smallcrop_pipelines.stereo.reproject.disparity_from_depth` with sub-pixel noise, holes
@@ -176,7 +176,8 @@ class DetectionNoise:
         )
 
 
-#: The training faults of the shipped weights: the light model plus those of another detector
+#: The realistic training faults (half of the shipped weights' captures, :data:`MIXED_NOISE`; all
+#: of the previous weights'): the light model plus those of another detector
 #: (false positives near the cluster, split masks, part of the cluster classified out of it,
 #: lower and per-capture scores, coarser masks), ranges starting at none. Calibrated on the
 #: classical segmenter's detections of seasons 300–301 (never training, validation or
@@ -194,8 +195,46 @@ REALISTIC_NOISE = DetectionNoise(
     p_dilate=0.6,
     p_hull=0.3,
 )
+
+
+@dataclass(frozen=True)
+class NoiseMix:
+    """Detector faults chosen per capture among several models (seeded by the season).
+
+    Each capture of a season takes ``models[k]`` with probability ``weights[k]`` (equal when
+    None), drawn from a generator of its own (``[seed, 78]``), so the faults' own random draws
+    come from the season's generator as for a single model.
+    """
+
+    models: tuple[DetectionNoise, ...]
+    weights: tuple[float, ...] | None = None
+
+    def __post_init__(self) -> None:
+        if not self.models:
+            raise ValueError("NoiseMix needs at least one model")
+        if self.weights is not None and (
+            len(self.weights) != len(self.models) or min(self.weights) < 0 or sum(self.weights) <= 0
+        ):
+            raise ValueError("NoiseMix weights must be one non-negative number per model, not all zero")
+
+    def pick(self, rng: np.random.Generator) -> DetectionNoise:
+        """One capture's model."""
+        if self.weights is None:
+            return self.models[int(rng.integers(len(self.models)))]
+        w = np.asarray(self.weights, dtype=np.float64)
+        return self.models[int(rng.choice(len(self.models), p=w / w.sum()))]
+
+
+#: Half light, half realistic faults, chosen per capture: the clean captures of the light model
+#: keep the network's geometry sharp (the truth-mask settings), the realistic ones teach it a
+#: real detector's faults (the classical segmenter's detections).
+MIXED_NOISE = NoiseMix((DetectionNoise(), REALISTIC_NOISE))
 #: Detector-fault models by name (the ``association_model`` asset's ``detector_faults``).
-NOISE_MODELS = {"light": DetectionNoise(), "realistic": REALISTIC_NOISE}
+NOISE_MODELS: dict[str, DetectionNoise | NoiseMix] = {
+    "light": DetectionNoise(),
+    "realistic": REALISTIC_NOISE,
+    "mixed": MIXED_NOISE,
+}
 
 
 def noisy_disparity(
@@ -727,7 +766,7 @@ class SeasonSpec:
     width: int
     height: int
     levels: SeasonLevels = DEFAULT_LEVELS
-    noise: DetectionNoise = DetectionNoise()
+    noise: DetectionNoise | NoiseMix = DetectionNoise()
     detector: str = "truth"
     disparity: str = "sgbm"
 
@@ -763,8 +802,10 @@ def labelled_season(spec: SeasonSpec) -> Iterator[LabelledCapture]:
         height=spec.height,
         levels=spec.levels,
     )
+    mix = np.random.default_rng([spec.seed, 78]) if isinstance(spec.noise, NoiseMix) else None
     for cap in caps:
-        lab = labelled_capture(cap, rng, spec.noise, spec.detector, spec.disparity)
+        noise = spec.noise.pick(mix) if mix is not None else spec.noise
+        lab = labelled_capture(cap, rng, noise, spec.detector, spec.disparity)
         if lab is not None:
             yield lab
 
@@ -845,7 +886,7 @@ def season_specs(
     width: int = 640,
     height: int = 480,
     level_cycle: Sequence[str] = ("default", "default", "medium", "hard"),
-    noise: DetectionNoise = DetectionNoise(),
+    noise: DetectionNoise | NoiseMix = DetectionNoise(),
     detector: str = "truth",
     disparity: str = "sgbm",
 ) -> list[SeasonSpec]:

@@ -13,8 +13,12 @@ Node initialisation (eq. 5.2): ``x0 = [CNN_denc(d) + CNN_penc(p) (+ MLP_cenc(c))
 ``L`` residual message-passing layers alternate self- and cross-edges (eq. 5.4), with
 multi-head scaled dot-product attention (eq. 5.5–5.6) and one MLP per layer; final linear
 projections give the matching descriptors (eq. 5.7), inner products the score matrix (eq. 5.8;
-tag–fruitlet entries are excluded: a tag never matches a fruitlet), a learnable dustbin ``z``
-augments it (eq. 5.9) and log-space Sinkhorn iterations solve the partial assignment with the
+tag–fruitlet entries are excluded: a tag never matches a fruitlet), optionally plus a pairwise
+geometric prior (``centre_prior``, an extension of the thesis: a learnable, bounded Gaussian
+kernel of the distance between the two nodes' tag-frame centres,
+:meth:`AttentionalAssociationNet.centre_prior_scores`; attention over node features cannot
+compute pairwise distances precisely, and they are what the Hungarian baseline matches on), a
+learnable dustbin ``z`` augments it (eq. 5.9) and log-space Sinkhorn iterations solve the partial assignment with the
 marginals of eq. 5.10. :func:`assignment_loss` is eq. 5.11 over the
 labelled (cluster) fruitlets only; :func:`mutual_matches` extracts matches by mutual best with a
 threshold.
@@ -34,6 +38,10 @@ from torch import nn
 
 #: Log-mass of padded rows and columns: exp of it is 0 in float32, and sums of it stay finite.
 _NEG = -1.0e4
+#: Initial ``w`` of the pairwise centre prior: softplus(8) ≈ 8 per squared 20 mm unit (σ ≈ 5 mm).
+_PRIOR_WEIGHT_INIT = 8.0
+#: Initial ``a`` of the pairwise centre prior: softplus(4) ≈ 4, the prior of two equal centres.
+_PRIOR_GAIN_INIT = 4.0
 
 
 @dataclass(frozen=True)
@@ -52,8 +60,15 @@ class GNNConfig:
             zeroed, the feature size stays).
         simple_positional: ablation ii: disparity and segmentation channels zeroed (x, y kept).
         centre_encoder: add an MLP encoding of the node's tag-frame 3-D centre (not in the thesis;
-            on by default: without it the benchmark's matching score drops from 95.8 % to 87.2 %
-            at the default setting and from 87.4 % to 62.1 % in the hard one, BENCHMARKS.md).
+            on by default: without it the benchmark's matching score of earlier weights dropped from
+            95.8 % to 87.2 % at the default setting and from 87.4 % to 62.1 % in the hard one).
+        centre_prior: add to the score matrix (eq. 5.8) the pairwise geometric prior
+            ``b + softplus(a) * exp(-softplus(w) * ||c_i - c_j||²)`` (learnable ``a``, ``w``, ``b``;
+            ``c`` in units of :data:`~.features.CENTRE_UNIT_M`) for pairs whose two tag-frame
+            centres are both valid, 0 otherwise (not in the thesis; see
+            :meth:`AttentionalAssociationNet.centre_prior_scores`).
+            Weights files written before this switch existed load with it off
+            (:meth:`from_dict`).
     """
 
     dim: int = 64
@@ -67,6 +82,7 @@ class GNNConfig:
     use_tag_flag: bool = True
     simple_positional: bool = False
     centre_encoder: bool = True
+    centre_prior: bool = True
 
     def __post_init__(self) -> None:
         if self.dim % self.heads:
@@ -85,7 +101,8 @@ class GNNConfig:
         unknown = set(data) - known
         if unknown:
             raise ValueError(f"unknown GNNConfig fields {sorted(unknown)}")
-        return cls(**data)
+        # files written before the pairwise prior existed have no such field: their networks had none
+        return cls(**{"centre_prior": False, **data})
 
 
 @dataclass
@@ -258,6 +275,34 @@ class AttentionalAssociationNet(nn.Module):
         self.gnn = nn.ModuleList(AttentionalPropagation(cfg.dim, cfg.heads) for _ in range(cfg.layers))
         self.final_proj = nn.Linear(cfg.dim, cfg.dim)
         self.dustbin = nn.Parameter(torch.tensor(1.0))
+        if cfg.centre_prior:
+            # at the start a kernel of σ = 5 mm (about the spread of true matches' centre distances
+            # at the default setting) worth 4 score units for equal centres
+            self.prior_gain = nn.Parameter(torch.tensor(_PRIOR_GAIN_INIT))
+            self.prior_weight = nn.Parameter(torch.tensor(_PRIOR_WEIGHT_INIT))
+            self.prior_bias = nn.Parameter(torch.tensor(0.0))
+
+    def centre_prior_scores(self, a: NodeBatch, b: NodeBatch) -> torch.Tensor:
+        """(B, M, N) pairwise geometric prior added to eq. 5.8 (``centre_prior``; not in the thesis).
+
+        ``b + softplus(a) * exp(-softplus(w) * ||c_i - c_j||²)`` where both nodes' tag-frame
+        centres are valid (their flag is set), 0 where either is unknown or padding: a node without
+        a centre is matched on its features alone. Both captures' centres are in the tag frame, so a
+        fruit that has not moved between the days gets the largest prior with its own earlier
+        detection.
+
+        The kernel is bounded (between ``b`` and ``b + softplus(a)``) on purpose: a few per cent of
+        the true matches of the training set have centres more than 20 mm apart (a wrong disparity,
+        a split or coarse mask, a fruit blown far), and the unbounded Gaussian log-kernel
+        ``b - softplus(w) * ||c_i - c_j||²`` tried first gave those pairs scores the node features
+        could not outweigh: its training loss stayed at 1.5–2.5 (MODEL_CARD.md).
+        """
+        ca, cb = a.centre, b.centre
+        valid = (ca[:, :, None, 3] > 0.5) & (cb[:, None, :, 3] > 0.5)
+        d2 = (ca[:, :, None, :3] - cb[:, None, :, :3]).square().sum(dim=-1)
+        softplus = nn.functional.softplus
+        prior = self.prior_bias + softplus(self.prior_gain) * torch.exp(-softplus(self.prior_weight) * d2)
+        return torch.where(valid, prior, torch.zeros_like(prior))
 
     def encode(self, nodes: NodeBatch) -> torch.Tensor:
         """Initial node features ``x0`` (B, N, D) of eq. 5.2 (padded nodes are zeros)."""
@@ -296,6 +341,8 @@ class AttentionalAssociationNet(nn.Module):
         f = self.final_proj(x)
         fa, fb = f[:nb_, :m], f[nb_:, :n]
         scores = fa @ fb.transpose(1, 2) / self.config.dim**0.5
+        if self.config.centre_prior:
+            scores = scores + self.centre_prior_scores(a, b)
         # a tag never matches a fruitlet: those entries get no mass (only the dustbins are left
         # to a capture's fruitlets when the other capture has none)
         scores = scores.masked_fill((a.tag[:, :, None] > 0.5) != (b.tag[:, None, :] > 0.5), _NEG)

@@ -41,6 +41,8 @@ def test_association_model_trains_writes_checked_weights_and_records_curves(tmp_
     assert "curves_plot" in meta and meta["parameters"].value > 0
     model, info = load_weights(weights)
     assert model.config.dim == 32 and info["asset_config"]["steps"] == 4 and info["device"] == "cpu"
+    # the defaults: the pairwise centre prior, light and realistic detector faults mixed per capture
+    assert model.config.centre_prior and info["data"]["detector_faults"] == "mixed"
     # the training set is cached under OUT: a second run simulates nothing new
     cached = sorted((out / "association" / "training_set").glob("*.npz"))
     assert len(cached) == 2

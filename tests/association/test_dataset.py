@@ -141,3 +141,41 @@ def test_realistic_detector_faults_add_false_positives_and_wrong_classes_reprodu
     for c in caps:
         ok = np.isfinite(c.obs.centres_tag_m).all(axis=1)
         assert np.all(np.abs(c.obs.centres_tag_m[ok]) < 0.5)
+
+
+def test_mixed_detector_faults_choose_a_model_per_capture_reproducibly():
+    """``detector_faults: mixed`` (NoiseMix): each capture takes one model, chosen by a generator of
+    its own seeded by the season; the same season gives the same choice and detections."""
+    from smallcrop_pipelines.association.dataset import (
+        MIXED_NOISE,
+        NOISE_MODELS,
+        REALISTIC_NOISE,
+        NoiseMix,
+        SeasonSpec,
+        labelled_season,
+    )
+
+    assert NOISE_MODELS["mixed"] == MIXED_NOISE and MIXED_NOISE.models == (DetectionNoise(), REALISTIC_NOISE)
+    with pytest.raises(ValueError):
+        NoiseMix(())
+    with pytest.raises(ValueError):
+        NoiseMix((DetectionNoise(),), weights=(1.0, 2.0))
+    picks = [MIXED_NOISE.pick(np.random.default_rng([1, k])) for k in range(40)]
+    assert DetectionNoise() in picks and REALISTIC_NOISE in picks
+    assert NoiseMix((REALISTIC_NOISE,), weights=(1.0,)).pick(np.random.default_rng(0)) == REALISTIC_NOISE
+
+    heavy = DetectionNoise(false_positives=(6.0, 6.0))
+    mix = NoiseMix((DetectionNoise(), heavy))
+    base = dict(seed=4244, n_clusters=2, days=("2024-05-18", "2024-05-21"), width=640, height=480)
+    spec = SeasonSpec(**base, noise=mix)
+    assert spec.key() not in (SeasonSpec(**base).key(), SeasonSpec(**base, noise=heavy).key())
+    caps = list(labelled_season(spec))
+    chooser = np.random.default_rng([4244, 78])
+    chosen = [mix.pick(chooser) for _ in caps]  # every capture's tag is found at this seed
+    assert heavy in chosen and DetectionNoise() in chosen
+    for cap, noise in zip(caps, chosen, strict=True):
+        has_fp = bool(np.any(cap.fruit_id < 0))
+        assert has_fp == (noise == heavy)
+    again = list(labelled_season(spec))
+    for a, b in zip(caps, again, strict=True):
+        np.testing.assert_array_equal(a.fruit_id, b.fruit_id)

@@ -1,6 +1,8 @@
 """The network's pieces on random inputs: Sinkhorn marginals (eq. 5.10), permutation
 equivariance, the loss (eq. 5.11), mutual-best matching, and that a few steps lower the loss."""
 
+from dataclasses import replace as dataclass_replace
+
 import numpy as np
 import pytest
 import torch
@@ -137,3 +139,80 @@ def test_a_few_steps_on_a_tiny_set_lower_the_loss():
         opt.step()
         losses.append(float(loss.detach()))
     assert losses[-1] < 0.5 * losses[0]
+
+
+def _with_centres(x: NodeBatch, centre: torch.Tensor) -> NodeBatch:
+    return NodeBatch(x.visual, x.positional, x.score, x.tag, centre, x.mask)
+
+
+def test_centre_prior_is_a_bounded_gaussian_kernel_of_valid_centres_and_zero_otherwise():
+    model = AttentionalAssociationNet(SMALL).eval()
+    with torch.no_grad():
+        model.prior_bias.fill_(0.3)
+    ca = torch.tensor([[[0.0, 0.0, 0.0, 1.0], [1.0, 0.0, 0.0, 1.0], [5.0, 5.0, 5.0, 0.0]]])
+    cb = torch.tensor([[[0.0, 0.5, 0.0, 1.0], [9.0, 9.0, 9.0, 0.0]]])
+    a = _with_centres(random_nodes(3, 1), ca)
+    b = _with_centres(random_nodes(2, 2), cb)
+    with torch.no_grad():
+        prior = model.centre_prior_scores(a, b)[0]
+    w = float(torch.nn.functional.softplus(model.prior_weight.detach()))
+    gain = float(torch.nn.functional.softplus(model.prior_gain.detach()))
+    assert prior[0, 0] == pytest.approx(0.3 + gain * np.exp(-w * 0.25), rel=1e-5)
+    assert prior[1, 0] == pytest.approx(0.3 + gain * np.exp(-w * 1.25), rel=1e-5)
+    assert 0.3 < float(prior[1, 0]) < float(prior[0, 0]) < 0.3 + gain  # bounded, nearer is higher
+    # a node without a valid centre: no contribution, whatever its (meaningless) coordinates
+    assert torch.all(prior[2] == 0) and torch.all(prior[:, 1] == 0)
+    # ... and the invalid nodes' coordinates do not change the assignment
+    moved_a = _with_centres(a, ca.clone().index_put_((torch.tensor([0]), torch.tensor([2])), torch.zeros(4)))
+    moved_b = _with_centres(b, torch.tensor([[[0.0, 0.5, 0.0, 1.0], [-3.0, 2.0, 1.0, 0.0]]]))
+    off = AttentionalAssociationNet(dataclass_replace(SMALL, centre_encoder=False)).eval()
+    with torch.no_grad():
+        assert torch.allclose(off(a, b), off(moved_a, moved_b), atol=1e-5)
+
+
+def test_centre_prior_pulls_nearby_centres_together():
+    """With everything else equal (the same node features on both sides), the prior alone decides."""
+    cfg = dataclass_replace(SMALL, centre_encoder=False)
+    model = AttentionalAssociationNet(cfg).eval()
+    a = random_nodes(4, 7, cfg, tag=False)
+    a = NodeBatch(
+        a.visual[:, :1].expand_as(a.visual).clone(),
+        a.positional[:, :1].expand_as(a.positional).clone(),
+        torch.full_like(a.score, 0.8),
+        a.tag,
+        torch.tensor(
+            [[[0.0, 0.0, 0.0, 1.0], [2.0, 0.0, 0.0, 1.0], [0.0, 2.0, 0.0, 1.0], [2.0, 2.0, 0.0, 1.0]]]
+        ),
+        a.mask,
+    )
+    order = torch.tensor([2, 0, 3, 1])
+    b = _with_centres(a, a.centre[:, order] + 0.05)
+    with torch.no_grad():
+        log_p = model(a, b)[0]
+    found = {(i, j) for i, j, _ in mutual_matches(log_p, 0.2)}
+    assert found == {(int(order[j]), j) for j in range(4)}
+    without = AttentionalAssociationNet(dataclass_replace(cfg, centre_prior=False)).eval()
+    with torch.no_grad():
+        flat = without(a, b)[0][:-1, :-1].exp()
+    assert torch.allclose(flat, flat[0, 0].expand_as(flat), atol=1e-4)  # no geometry: no preference
+
+
+def test_a_config_without_centre_prior_loads_with_the_prior_off(tmp_path):
+    from smallcrop_pipelines.association.train import load_weights, save_weights
+
+    old = SMALL.to_dict()
+    del old["centre_prior"]
+    assert GNNConfig.from_dict(old).centre_prior is False
+    assert GNNConfig.from_dict(SMALL.to_dict()) == SMALL and SMALL.centre_prior
+    model = AttentionalAssociationNet(GNNConfig.from_dict(old))
+    assert not any("prior" in k for k in model.state_dict())
+    # a weights file as written before the switch existed
+    path = tmp_path / "old.pt"
+    save_weights(path, model)
+    payload = torch.load(path, weights_only=True)
+    del payload["config"]["centre_prior"]
+    torch.save(payload, path)
+    loaded, _ = load_weights(path, check=False)
+    assert loaded.config.centre_prior is False
+    with pytest.raises(ValueError, match="unknown GNNConfig"):
+        GNNConfig.from_dict({**old, "centre_priors": True})

@@ -17,9 +17,10 @@ def test_shipped_weights_are_small_checked_and_load_with_weights_only():
     assert DEFAULT_WEIGHTS.is_file() and DEFAULT_WEIGHTS.stat().st_size < 5_000_000
     assert checksum_path(DEFAULT_WEIGHTS).read_text().split()[0] == file_sha256(DEFAULT_WEIGHTS)
     model, info = load_weights(DEFAULT_WEIGHTS)
-    assert info["data"]["train_seeds"] and info["data"]["detector_faults"] == "realistic"
-    # validation on the realistic detector faults (false positives, wrong classes): harder than truth masks
-    assert info["final_val"]["matching_score"] > 0.8
+    assert info["data"]["train_seeds"] and info["data"]["detector_faults"] == "mixed"
+    assert model.config.centre_prior and model.config.centre_encoder
+    # validation on light and realistic detector faults (false positives, wrong classes) mixed per capture
+    assert info["final_val"]["matching_score"] > 0.85
 
 
 def test_an_altered_or_unchecked_weights_file_is_refused(tmp_path):
