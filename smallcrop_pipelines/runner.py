@@ -277,15 +277,18 @@ def run_captures(
     size = max(1, min(batch_size, -(-len(plan.runs) // workers)))
     batches = batch_runs(plan.runs, order, size)
 
+    def failed(run: PlannedRun, reason: str) -> None:
+        summary.failed.append((run.ref.relpath, reason))
+        progress(f"    FAILED {run.ref.relpath}: {reason}")
+        record_failed_capture(out, run.ref, run.versions.images, reason)
+
     def run_alone(run: PlannedRun) -> None:
         outcome = execute_batch(job, instance, PlannedBatch((run,)), extra)
         summary.run_ids.append(outcome.run_id)
         if outcome.success:
             summary.succeeded.append(run.ref.relpath)
-            return
-        summary.failed.append((run.ref.relpath, outcome.reason))
-        progress(f"    FAILED {run.ref.relpath}: {outcome.reason}")
-        record_failed_capture(out, run.ref, run.versions.images, outcome.reason)
+        else:
+            failed(run, outcome.reason)
 
     def finished(i: int, batch: PlannedBatch, outcome: BatchOutcome) -> None:
         summary.run_ids.append(outcome.run_id)
@@ -296,10 +299,7 @@ def run_captures(
             summary.succeeded.extend(run.ref.relpath for run in batch.runs)
             return
         if len(batch.runs) == 1:
-            run = batch.runs[0]
-            summary.failed.append((run.ref.relpath, outcome.reason))
-            progress(f"    FAILED {run.ref.relpath}: {outcome.reason}")
-            record_failed_capture(out, run.ref, run.versions.images, outcome.reason)
+            failed(batch.runs[0], outcome.reason)
             return
         # the captures that did not fail are stored and materialised up to the failed step: plan
         # again what each still needs and run them one by one, so each failure is its own

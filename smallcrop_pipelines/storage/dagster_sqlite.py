@@ -24,13 +24,11 @@ WAL needs a local file system: on a network file system (NFS) use Dagster's Post
 
 from __future__ import annotations
 
-import threading
 from collections import OrderedDict
 from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import Any
 
-from dagster._config import StringSource
 from dagster._core.storage.event_log.sqlite.sqlite_event_log import (
     INDEX_SHARD_NAME,
     SQLITE_BUSY_TIMEOUT_SECONDS,
@@ -90,37 +88,32 @@ class PooledSqliteEventLogStorage(SqliteEventLogStorage):
     """
 
     def __init__(self, base_dir: str, inst_data: ConfigurableClassData | None = None) -> None:
-        self._engines: OrderedDict[str, Engine] = OrderedDict()
-        self._engines_lock = threading.Lock()
+        self._engines: OrderedDict[str, Engine] = OrderedDict()  # guarded by the parent's _db_lock
         super().__init__(base_dir, inst_data=inst_data)
 
     @classmethod
-    def config_type(cls) -> dict[str, Any]:
-        return {"base_dir": StringSource}
-
-    @classmethod
     def from_config_value(cls, inst_data: ConfigurableClassData | None, config_value: Any):
-        return cls(inst_data=inst_data, **config_value)
+        return cls(inst_data=inst_data, **config_value)  # the parent's names its own class
 
     def _engine(self, shard: str) -> Engine:
-        with self._engines_lock:
-            engine = self._engines.get(shard)
-            if engine is not None:
-                self._engines.move_to_end(shard)
-                return engine
-            engine = create_engine(
-                self.conn_string_for_shard(shard),
-                poolclass=QueuePool,
-                pool_size=1,
-                max_overflow=4,
-                connect_args={"timeout": SQLITE_BUSY_TIMEOUT_SECONDS, "check_same_thread": False},
-            )
-            event.listen(engine, "connect", _pragmas)
-            self._engines[shard] = engine
-            runs = [s for s in self._engines if s != INDEX_SHARD_NAME]
-            for old in runs[: max(0, len(runs) - OPEN_SHARDS)]:
-                self._engines.pop(old).dispose()
+        """The open engine of ``shard`` (created on first use); the caller holds ``_db_lock``."""
+        engine = self._engines.get(shard)
+        if engine is not None:
+            self._engines.move_to_end(shard)
             return engine
+        engine = create_engine(
+            self.conn_string_for_shard(shard),
+            poolclass=QueuePool,
+            pool_size=1,
+            max_overflow=4,
+            connect_args={"timeout": SQLITE_BUSY_TIMEOUT_SECONDS, "check_same_thread": False},
+        )
+        event.listen(engine, "connect", _pragmas)
+        self._engines[shard] = engine
+        runs = [s for s in self._engines if s != INDEX_SHARD_NAME]
+        for old in runs[: max(0, len(runs) - OPEN_SHARDS)]:
+            self._engines.pop(old).dispose()
+        return engine
 
     @contextmanager
     def _connect(self, shard: str) -> Iterator[Any]:
@@ -144,7 +137,7 @@ class PooledSqliteEventLogStorage(SqliteEventLogStorage):
         )
 
     def _dispose_engines(self, keep_index: bool) -> None:
-        with self._engines_lock:
+        with self._db_lock:
             for shard in list(self._engines):
                 if keep_index and shard == INDEX_SHARD_NAME:
                     continue
@@ -188,16 +181,8 @@ class SmallcropSqliteStorage(DagsterSqliteStorage):
         super(DagsterSqliteStorage, self).__init__()
 
     @classmethod
-    def config_type(cls) -> dict[str, Any]:
-        return {"base_dir": StringSource}
-
-    @classmethod
     def from_config_value(cls, inst_data: ConfigurableClassData | None, config_value: Any):
-        return cls(inst_data=inst_data, **config_value)
-
-    @classmethod
-    def from_local(cls, base_dir: str, inst_data: ConfigurableClassData | None = None):
-        return cls(base_dir, inst_data=inst_data)
+        return cls(inst_data=inst_data, **config_value)  # the parent's names its own class
 
 
 def storage_config(home: str) -> dict[str, Any]:
