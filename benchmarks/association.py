@@ -16,22 +16,30 @@ captures of one tag on different days is matched by
   centre encoder of the node features and the pairwise centre prior of the scores; made with
   ``--train-ablations [--training-cache DIR]``, which runs the ``association_model`` asset with
   the shipped weights' configuration and one switch changed),
-* ``hungarian`` — the baseline (tag-frame centres, 8 mm gate),
+* ``hungarian`` — the baseline (tag-frame centres, 8 mm gate), and with the anchors' 4 mm gate alone,
+* ``gnn+anchors`` / ``gnn+veto`` — the network combined with the Hungarian pairs within the tight
+  gate :data:`~smallcrop_pipelines.association.ANCHOR_GATE_M` (the ``gnn`` associator with
+  ``anchors: fill`` / ``anchors: veto``),
 
 and scored as in the thesis, over the target-cluster fruitlets: precision and recall of the
 predicted matches, and the matching score — per pair, the share of the target-cluster fruitlets
 of both captures whose association (their partner, or none when their fruit is not in the other
 capture) is correct; averaged over pairs — against the match threshold (Fig. 5.15 left). Also the
 milliseconds per pair on the CPU (features of both captures, the network, the matching; best of
-three per pair, median over pairs; one torch thread — the matcher's default — and torch's default). ``--detector classical`` runs the classical segmenter instead of the
-truth masks (slower: ~1 s per capture). With ``--write`` the results replace the association
-section of ``BENCHMARKS.md``.
+three per pair, median over pairs; one torch thread — the matcher's default — and torch's default),
+and each gnn variant's per-pair difference to the baseline with a 95 % interval from resampling
+whole clusters. ``--detector classical`` runs the classical segmenter instead of the truth masks
+(slower: ~1 s per capture). ``--development`` uses the development seeds (300… default, 302…
+hard: where choices are made) instead. ``--seasons 6`` gives 216 pairs per setting (~40 s per
+season to render on one core; ``--cache DIR`` keeps each rendered season, ~65 MB, for reruns). With
+``--write`` the results replace the association section of ``BENCHMARKS.md``.
 """
 
 from __future__ import annotations
 
 import argparse
 import datetime as dt
+import functools
 import json
 import os
 import statistics
@@ -43,6 +51,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from benchmarks.stereo import machine  # noqa: E402
+from smallcrop_pipelines.association import ANCHOR_GATE_M  # noqa: E402
 
 BEGIN, END = "<!-- association:begin -->", "<!-- association:end -->"
 THRESHOLDS = (0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
@@ -54,14 +63,23 @@ ABLATIONS = {
     "no_centre": ("no centre encoder (the thesis's local features only)", {"centre_encoder": False}),
     "no_prior": ("no pairwise centre prior", {"centre_prior": False}),
 }
+#: First seed of each setting: the evaluation seeds (never used for training or for choices).
 SETTINGS = {"default": 9000, "hard": 9100}
-#: Pair rules of the gnn: (the matcher's rule, centre gate in m; 0: none).
+#: The development seeds (``--development``; choices are made on these: the model card's table).
+DEVELOPMENT_SETTINGS = {"default": 300, "hard": 302}
+#: Variants of the gnn: (the matcher's rule, centre gate in m (0: none), anchor gate in m (0: no
+#: anchors), anchor mode); the keys name the table rows: "<rule>" for the network alone,
+#: "anchors: <mode>" for the network combined with the tight-gate Hungarian anchors.
 RULES = {
-    "all": ("all", 0.03),
-    "either": ("either", 0.03),
-    "both": ("both", 0.03),
-    "all, no gate": ("all", 0.0),
+    "all": ("all", 0.03, 0.0, "fill"),
+    "either": ("either", 0.03, 0.0, "fill"),
+    "both": ("both", 0.03, 0.0, "fill"),
+    "all, no gate": ("all", 0.0, 0.0, "fill"),
+    "anchors: fill": ("all", 0.03, ANCHOR_GATE_M, "fill"),
+    "anchors: veto": ("all", 0.03, ANCHOR_GATE_M, "veto"),
 }
+#: Matcher and rule shown in the tables for the combined variants.
+ROW_NAMES = {"anchors: fill": ("gnn+anchors", "all"), "anchors: veto": ("gnn+veto", "all")}
 #: The gnn associator's default rule (bold in the tables; the threshold and ablation tables use it).
 DEFAULT_RULE = "all"
 
@@ -75,22 +93,20 @@ def labelled_set(
     log,
     cache=None,
     detector: str = "truth",
+    first_seed: int | None = None,
 ) -> list:
-    """The labelled captures of a setting (pickled in ``cache``, a development convenience)."""
+    """The labelled captures of a setting, seasons from ``first_seed`` (default: the setting's
+    evaluation seed), each season pickled (zlib) in ``cache`` (a development convenience: a run
+    with more seasons reuses the seasons already there), and the season seed of each capture (tag
+    ids repeat across seasons)."""
     import pickle
+    import zlib
 
     from smallcrop_pipelines.association.dataset import labelled_season, season_specs
 
-    path = None
-    if cache:
-        name = f"{setting}_{SETTINGS[setting]}_{seasons}x{clusters}_{width}x{height}"
-        path = Path(cache) / f"{name}{'' if detector == 'truth' else '_' + detector}.pkl"
-        if path.is_file():
-            with open(path, "rb") as fh:
-                return pickle.load(fh)
-
+    first = SETTINGS[setting] if first_seed is None else first_seed
     specs = season_specs(
-        SETTINGS[setting],
+        first,
         seasons,
         n_clusters=clusters,
         width=width,
@@ -98,23 +114,49 @@ def labelled_set(
         level_cycle=[setting],
         detector=detector,
     )
-    out = []
+    out, season_of = [], []
     for spec in specs:
+        path = None
+        if cache:
+            name = f"{setting}_{spec.seed}_{clusters}_{width}x{height}_{spec.key()}"
+            # the season's key covers the simulator; the classical segmenter changes on its own
+            suffix = "" if detector == "truth" else f"_{detector}_{segmenter_fingerprint()}"
+            path = Path(cache) / f"{name}{suffix}.pkl.z"
+        if path is not None and path.is_file():
+            caps = pickle.loads(zlib.decompress(path.read_bytes()))
+            out.extend(caps)
+            season_of.extend([spec.seed] * len(caps))
+            continue
         t = time.perf_counter()
         caps = list(labelled_season(spec))
         out.extend(caps)
+        season_of.extend([spec.seed] * len(caps))
         log(f"{setting}: season {spec.seed}: {len(caps)} captures ({time.perf_counter() - t:.0f} s)")
-    if path is not None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        with open(path, "wb") as fh:
-            pickle.dump(out, fh)
-    return out
+        if path is not None:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_suffix(".tmp")
+            tmp.write_bytes(zlib.compress(pickle.dumps(caps, protocol=5), 1))
+            tmp.replace(path)
+    return out, season_of
 
 
-def pairs_of(caps: list) -> list[tuple[int, int]]:
-    groups: dict[int, list[int]] = {}
+@functools.lru_cache(maxsize=1)
+def segmenter_fingerprint() -> str:
+    """sha256 (12 hex) of the classical segmenter's source as this process imported it (its
+    detections are cached by it; read once, so a file edited during a run does not rename the
+    seasons still made with the imported code)."""
+    import hashlib
+
+    from smallcrop_pipelines.fruitlets import classical
+
+    return hashlib.sha256(Path(classical.__file__).read_bytes()).hexdigest()[:12]
+
+
+def pairs_of(caps: list, season_of: list[int]) -> list[tuple[int, int]]:
+    """Index pairs (earlier, later) of captures of one cluster (season and tag) on different days."""
+    groups: dict[tuple[int, int], list[int]] = {}
     for k, c in enumerate(caps):
-        groups.setdefault(c.obs.tag_id, []).append(k)
+        groups.setdefault((season_of[k], c.obs.tag_id), []).append(k)
     out = []
     for idx in groups.values():
         idx = sorted(idx, key=lambda k: (caps[k].obs.day, caps[k].obs.capture))
@@ -123,9 +165,12 @@ def pairs_of(caps: list) -> list[tuple[int, int]]:
     return out
 
 
-def evaluate_gnn(matcher, caps, pairs) -> tuple[dict[str, dict[float, dict[str, float]]], list[float]]:
+def evaluate_gnn(
+    matcher, caps, pairs, per_pair: dict[str, list] | None = None, threshold: float | None = None
+) -> tuple[dict[str, dict[float, dict[str, float]]], list[float]]:
     """Metrics per pair rule (:data:`RULES`) and threshold, and the per-pair milliseconds of
-    ``match`` with the default rule (fresh features for every pair)."""
+    ``match`` with the default rule (fresh features for every pair). ``per_pair[rule]`` (for the
+    rules it names) gets each pair's matching score at ``threshold`` (None: no target fruitlet)."""
     from smallcrop_pipelines.association.inference import select_pairs
     from smallcrop_pipelines.association.train import MatchCounts, pair_counts
 
@@ -141,8 +186,9 @@ def evaluate_gnn(matcher, caps, pairs) -> tuple[dict[str, dict[float, dict[str, 
             best = min(best, (time.perf_counter() - start) * 1000)
         ms.append(best)
         log_p, na, nb = matcher.log_assignment(ca.obs, cb.obs)
+        anchors = {g: matcher.anchors(ca.obs, cb.obs, g) for g in {v[2] for v in RULES.values()}}
         for t in THRESHOLDS:
-            for rule, (kept, gate) in RULES.items():
+            for rule, (kept, gate, anchor_gate, mode) in RULES.items():
                 pred = select_pairs(
                     log_p,
                     na,
@@ -152,27 +198,39 @@ def evaluate_gnn(matcher, caps, pairs) -> tuple[dict[str, dict[float, dict[str, 
                     threshold=t,
                     rule=kept,
                     gate_m=gate,
+                    anchors=anchors[anchor_gate],
+                    anchor_mode=mode,
                 )
-                counts[rule][t].add(pair_counts(pred, ca.fruit_id, ca.target, cb.fruit_id, cb.target))
+                c = pair_counts(pred, ca.fruit_id, ca.target, cb.fruit_id, cb.target)
+                counts[rule][t].add(c)
+                if per_pair is not None and rule in per_pair and t == threshold:
+                    per_pair[rule].append(c.ms_sum if c.pairs else None)
     return {rule: {t: _summary(c) for t, c in by_t.items()} for rule, by_t in counts.items()}, ms
 
 
-def evaluate_hungarian(caps, pairs) -> tuple[dict[str, dict[str, float]], list[float]]:
-    """The baseline as the pipeline calls it ("all": every fruitlet, 8 mm gate) and with
-    ``in_cluster_only`` ("both")."""
+def evaluate_hungarian(
+    caps, pairs, per_pair: list | None = None
+) -> tuple[dict[str, dict[str, float]], list[float]]:
+    """The baseline as the pipeline calls it ("all": every fruitlet, 8 mm gate), with
+    ``in_cluster_only`` ("both"), and with the anchors' tight gate alone ("anchors only")."""
     from smallcrop_pipelines.association.train import MatchCounts, pair_counts
     from smallcrop_pipelines.fruitlets.association import hungarian_match
 
-    counts = {"all": MatchCounts(), "both": MatchCounts()}
+    counts = {"all": MatchCounts(), "both": MatchCounts(), "anchors only": MatchCounts()}
     ms = []
     for a, b in pairs:
         ca, cb = caps[a], caps[b]
         start = time.perf_counter()
         pred = hungarian_match(ca.obs, cb.obs)
         ms.append((time.perf_counter() - start) * 1000)
-        counts["all"].add(pair_counts(pred, ca.fruit_id, ca.target, cb.fruit_id, cb.target))
+        c = pair_counts(pred, ca.fruit_id, ca.target, cb.fruit_id, cb.target)
+        counts["all"].add(c)
+        if per_pair is not None:  # the baseline as the pipeline calls it
+            per_pair.append(c.ms_sum if c.pairs else None)
         pred = hungarian_match(ca.obs, cb.obs, in_cluster_only=True)
         counts["both"].add(pair_counts(pred, ca.fruit_id, ca.target, cb.fruit_id, cb.target))
+        pred = hungarian_match(ca.obs, cb.obs, gate_m=ANCHOR_GATE_M)
+        counts["anchors only"].add(pair_counts(pred, ca.fruit_id, ca.target, cb.fruit_id, cb.target))
     return {rule: _summary(c) for rule, c in counts.items()}, ms
 
 
@@ -234,7 +292,10 @@ def run(args, log) -> dict:
         "size": [args.width, args.height],
         "detectors": args.detector,
         "seasons": args.seasons,
+        "seed_set": "development" if args.development else "evaluation",
         "clusters": args.clusters,
+        "anchor_gate_m": ANCHOR_GATE_M,
+        "classical_segmenter": segmenter_fingerprint(),
         "models": {k: v[1] for k, v in models.items()},
         "settings": {},
     }
@@ -243,12 +304,15 @@ def run(args, log) -> dict:
     runs = [(s, d) for d in args.detector for s in args.settings]
     if args.classical_default_only:
         runs = [(s, d) for s, d in runs if d == "truth" or s == "default"]
+    first_seeds = DEVELOPMENT_SETTINGS if args.development else SETTINGS
     for setting, detector in runs:
-        caps = labelled_set(
-            setting, args.seasons, args.clusters, args.width, args.height, log, args.cache, detector
+        first = first_seeds[setting]
+        caps, season_of = labelled_set(
+            setting, args.seasons, args.clusters, args.width, args.height, log, args.cache, detector, first
         )
-        pairs = pairs_of(caps)
-        seeds = [SETTINGS[setting], SETTINGS[setting] + args.seasons - 1]
+        pairs = pairs_of(caps, season_of)
+        clusters = [(season_of[a], caps[a].obs.tag_id) for a, _ in pairs]
+        seeds = [first, first + args.seasons - 1]
         entry: dict = {
             "seeds": seeds,
             "captures": len(caps),
@@ -257,11 +321,15 @@ def run(args, log) -> dict:
             "detector": detector,
         }
         entry["target_fruitlets"] = int(sum(int(c.target.sum()) for c in caps))
-        h, h_ms = evaluate_hungarian(caps, pairs)
+        entry["clusters"] = len(set(clusters))
+        per_pair: dict[str, list] = {"hungarian": [], **{rule: [] for rule in COMPARED}}
+        h, h_ms = evaluate_hungarian(caps, pairs, per_pair["hungarian"])
         entry["hungarian"] = {**h, "ms_median": statistics.median(h_ms)}
         for name, matcher in matchers.items():
             matcher.threads = 1
-            metrics, ms1 = evaluate_gnn(matcher, caps, pairs)
+            metrics, ms1 = evaluate_gnn(
+                matcher, caps, pairs, per_pair if name == "gnn" else None, args.threshold
+            )
             entry["models"][name] = {"thresholds": metrics, "ms_median_1thread": statistics.median(ms1)}
             if name == "gnn":
                 matcher.threads = None  # torch's default
@@ -270,12 +338,47 @@ def run(args, log) -> dict:
                 entry["models"][name]["ms_median_default_threads"] = statistics.median(ms2)
                 entry["models"][name]["ms_p90_1thread"] = sorted(ms1)[int(0.9 * (len(ms1) - 1))]
             log(f"{setting}, {detector}: {name} done")
+        entry["against_hungarian"] = {
+            rule: bootstrap_difference(per_pair[rule], per_pair["hungarian"], clusters) for rule in COMPARED
+        }
         label = setting if detector == "truth" else f"{setting}, {detector} detections"
         result["settings"][label] = entry
     result["default_threads"] = default_threads
     result["load_after"] = round(os.getloadavg()[0], 2)
     result["default_weights_is_shipped"] = weights.resolve() == Path(DEFAULT_WEIGHTS).resolve()
     return result
+
+
+#: gnn variants compared with the Hungarian baseline pair by pair (the cluster bootstrap).
+COMPARED = ("all", "anchors: fill")
+
+
+def bootstrap_difference(
+    x: list, y: list, clusters: list, draws: int = 2000, seed: int = 0
+) -> dict[str, float]:
+    """Mean per-pair difference ``x − y`` of matching scores (pairs without target fruitlets left
+    out) and its 95 % interval from ``draws`` resamples of whole clusters (the pairs of one
+    cluster share its fruit, so they are not independent)."""
+    import numpy as np
+
+    keep = [k for k in range(len(x)) if x[k] is not None and y[k] is not None]
+    names = sorted({clusters[k] for k in keep})
+    index = {c: i for i, c in enumerate(names)}
+    cl = np.array([index[clusters[k]] for k in keep])
+    d = np.array([x[k] - y[k] for k in keep], dtype=float)
+    sums, counts = np.bincount(cl, d, len(names)), np.bincount(cl, minlength=len(names))
+    rng = np.random.default_rng(seed)
+    pick = rng.integers(0, len(names), (draws, len(names)))
+    means = sums[pick].sum(axis=1) / counts[pick].sum(axis=1)
+    lo, hi = np.percentile(means, [2.5, 97.5])
+    return {
+        "mean": float(d.mean()),
+        "low": float(lo),
+        "high": float(hi),
+        "better_pairs": int((d > 1e-9).sum()),
+        "worse_pairs": int((d < -1e-9).sum()),
+        "pairs": len(d),
+    }
 
 
 def _pct(x: float) -> str:
@@ -290,12 +393,18 @@ def format_result(r: dict, threshold: float) -> str:
         f"after the run: {r['load_before']} / {r['load_after']} (the machine is shared; timings move with it).",
         f"Weights: `{r['weights']}` (sha256 `{r['sha256'][:16]}…`). Captures rendered at "
         f"{r['size'][0]}×{r['size'][1]}; per setting {r['seasons']} seasons × {r['clusters']} clusters × 4 days "
-        "(seeds never used for training); every pair of days of a tag. Disparity: the pipeline's default "
+        + (
+            "(the development seeds: never used for training; choices are made on these)"
+            if r.get("seed_set") == "development"
+            else "(evaluation seeds: never used for training or for choices)"
+        )
+        + "; every pair of days of a tag. Disparity: the pipeline's default "
         "SGBM on the rendered pair; tag pose by `tag_pose_from_stereo` (robust plane); fruit centres in the "
         "tag frame: the median 3-D point of each mask's valid disparities "
         "(`smallcrop_pipelines.fruitlets.centres.fruit_centre_camera`). "
         "Detections: the truth masks with a detector's faults (misses, ±1 px masks, 3 % wrong classes), "
-        "or, in the rows marked so, the classical segmenter's (labelled with the fruit they cover).",
+        "or, in the rows marked so, the classical segmenter's (labelled with the fruit they cover; "
+        f"`smallcrop_pipelines/fruitlets/classical.py` sha256 `{r.get('classical_segmenter', '?')}`).",
         "Targets (issue 4): matching score ≥ 97 % at the default setting (thesis: 95.1 %), above the "
         "Hungarian baseline in the hard setting, ≤ 20 ms per pair on this machine (thesis: 570 ms on a GPU).",
         "",
@@ -306,6 +415,11 @@ def format_result(r: dict, threshold: float) -> str:
         "fruitlets are scored: precision over predicted pairs involving one, recall over true matches "
         "between two, matching score per pair = share of the target fruitlets of both captures whose "
         "partner (or none) is right, mean over pairs.",
+        f"*gnn+anchors*: the Hungarian pairs within {1000 * r['anchor_gate_m']:g} mm (`ANCHOR_GATE_M`, "
+        "derived from the rig and the crop) are accepted first, the network's mutual best pairs (rule *all*, "
+        "30 mm gate) "
+        "fill in among the remaining detections (`anchor_mode: fill`); *gnn+veto*: the network's pairs minus "
+        "those that contradict such an anchor (`anchor_mode: veto`).",
         "",
         f"### At the default match threshold ({threshold})",
         "",
@@ -316,31 +430,66 @@ def format_result(r: dict, threshold: float) -> str:
         seeds = f"{e['seeds'][0]}–{e['seeds'][1]}"
         head = f"| {setting} | {seeds} | {e['pairs']} | {e['target_fruitlets']} "
         g = e["models"]["gnn"]
-        timing = (
-            f"{g['ms_median_1thread']:.1f} (1 thread, the default; p90 {g['ms_p90_1thread']:.1f}), "
-            f"{g['ms_median_default_threads']:.1f} ({r['default_threads']} threads)"
-        )
+        timing = f"{g['ms_median_1thread']:.1f} (1 thread, the default; p90 {g['ms_p90_1thread']:.1f})"
+        if r["default_threads"] > 1:
+            timing += f", {g['ms_median_default_threads']:.1f} ({r['default_threads']} threads)"
+        else:
+            timing += "; torch's default was 1 thread (one core allowed)"
         for rule in RULES:
             m = g["thresholds"][rule][threshold]
             ms_text = _pct(m["matching_score"])
+            name, shown = ROW_NAMES.get(rule, ("gnn", rule))
             lines.append(
-                head + f"| gnn | {rule} | {_pct(m['precision'])} | {_pct(m['recall'])} | "
+                head + f"| {name} | {shown} | {_pct(m['precision'])} | {_pct(m['recall'])} | "
                 f"{'**' + ms_text + '**' if rule == DEFAULT_RULE else ms_text} | {timing if rule == DEFAULT_RULE else ''} |"
             )
-        for rule in ("all", "both"):
+        for rule in e["hungarian"]:
+            if rule == "ms_median":
+                continue
             h = e["hungarian"][rule]
+            shown = (
+                f"all, {1000 * r['anchor_gate_m']:g} mm gate (the anchors alone)"
+                if rule == "anchors only"
+                else rule
+            )
             lines.append(
-                head + f"| hungarian | {rule} | {_pct(h['precision'])} | {_pct(h['recall'])} | "
+                head + f"| hungarian | {shown} | {_pct(h['precision'])} | {_pct(h['recall'])} | "
                 f"{_pct(h['matching_score'])} | {e['hungarian']['ms_median']:.2f} |"
             )
-    lines += ["", f"### Against the match threshold (thesis Fig. 5.15 left): gnn, rule *{DEFAULT_RULE}*", ""]
+    lines += [
+        "",
+        "### Against the Hungarian baseline, pair by pair",
+        "",
+        "Difference in matching score to the baseline (rule *all*, 8 mm gate) at the default threshold: "
+        "mean over pairs, 95 % interval from 2000 resamples of whole clusters (a cluster's pairs share "
+        "its fruit), and the number of pairs where the matcher is better / worse.",
+        "",
+        "| setting | clusters | pairs | matcher | difference | 95 % interval | pairs better / worse |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for setting, e in r["settings"].items():
+        for rule, b in e["against_hungarian"].items():
+            name = ROW_NAMES.get(rule, ("gnn", rule))[0]
+            lines.append(
+                f"| {setting} | {e['clusters']} | {b['pairs']} | {name} | {100 * b['mean']:+.1f} points | "
+                f"{100 * b['low']:+.1f} … {100 * b['high']:+.1f} | "
+                f"{b['better_pairs']} / {b['worse_pairs']} |"
+            )
+    lines += [
+        "",
+        "### Against the match threshold (thesis Fig. 5.15 left): gnn and gnn+anchors, "
+        f"rule *{DEFAULT_RULE}*",
+        "",
+    ]
     header = "| setting | measure | " + " | ".join(str(t) for t in THRESHOLDS) + " |"
     lines += [header, "|---|---|" + "---|" * len(THRESHOLDS)]
     for setting, e in r["settings"].items():
-        by_t = e["models"]["gnn"]["thresholds"][DEFAULT_RULE]
-        for key in ("precision", "recall", "matching_score"):
-            row = " | ".join(_pct(by_t[t][key]) for t in THRESHOLDS)
-            lines.append(f"| {setting} | {key.replace('_', ' ')} | {row} |")
+        for rule in (DEFAULT_RULE, "anchors: fill"):
+            by_t = e["models"]["gnn"]["thresholds"][rule]
+            shown = ROW_NAMES.get(rule, ("gnn", rule))[0]
+            for key in ("precision", "recall", "matching_score"):
+                row = " | ".join(_pct(by_t[t][key]) for t in THRESHOLDS)
+                lines.append(f"| {setting} | {shown}: {key.replace('_', ' ')} | {row} |")
     lines += [
         "",
         f"### Ablations (thesis Fig. 5.15 right): matching score against the threshold, rule *{DEFAULT_RULE}*",
@@ -406,6 +555,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--training-cache", help="training-set cache for --train-ablations (default: under --ablations)"
     )
+    p.add_argument(
+        "--development",
+        action="store_true",
+        help=f"the development seeds ({DEVELOPMENT_SETTINGS}) instead of the evaluation seeds ({SETTINGS})",
+    )
     p.add_argument("--cache", help="keep the rendered evaluation captures here (pickles; for development)")
     p.add_argument("--write", action="store_true", help="replace the association section of BENCHMARKS.md")
     args = p.parse_args(argv)
@@ -415,6 +569,8 @@ def main(argv: list[str] | None = None) -> int:
 
     if args.threshold not in THRESHOLDS:
         raise SystemExit(f"--threshold must be one of {THRESHOLDS}")
+    if args.development and args.write:
+        raise SystemExit("--write records the evaluation seeds: not with --development")
     if args.train_ablations:
         train_ablations(Path(args.ablations), log, args.training_cache)
     result = run(args, log)

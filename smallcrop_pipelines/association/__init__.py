@@ -16,3 +16,26 @@ DEFAULT_WEIGHTS = Path(__file__).resolve().parents[2] / "assets" / "association"
 DEFAULT_MATCH_THRESHOLD = 0.2
 #: Default pair rule of the gnn associator (:data:`~.inference.PAIR_RULES`): any class.
 DEFAULT_PAIR_RULE = "all"
+#: Tight gate of the geometric anchors (metres, tag frame), set from the rig and the crop, not
+#: fitted to any benchmark seed. An anchor must be (1) wider than the distance a fruitlet's
+#: measured centre moves between two captures when nothing went wrong, and (2) narrower than the
+#: distance to any other fruitlet's centre, so that a pair inside it cannot be two fruit.
+#:
+#: (1) The budget of an undisturbed fruitlet, per capture pair up to a week apart:
+#:   * growth: 0.3–0.55 mm a day in diameter in the thinning window, ≤ 3.9 mm in 7 days; the
+#:     median 3-D point of the visible surface moves towards the camera by about half of that,
+#:     ≤ 1.9 mm;
+#:   * sway relative to the tag (the plant's sway moves the tag too): ~0.5 mm per axis and day
+#:     (the simulator's default, ``FRUIT_MOVE_STD_M``), so the difference of two days is ~0.7 mm
+#:     per axis, ≤ 2 mm in 3-D at two sigma;
+#:   * stereo: depth noise σ_Z = Z² σ_d / (f B) with f = 1750 px, B = 6 cm and σ_d ≈ 0.25 px of
+#:     SGBM is 0.1 mm at 0.2 m and 0.3 mm at 0.35 m; the median over a mask averages much of it,
+#:     but which pixels are valid changes with occlusion, and the tag pose's own error (~1° at
+#:     1–3 cm from the tag) adds ~0.5 mm: ≤ 1 mm together per capture, for each of the two;
+#:   added in quadrature: √(1.9² + 2² + 1² + 1²) ≈ 3.1 mm.
+#: (2) Two fruitlets of a cluster at most touch: their centres are at least a diameter apart, and
+#:   the smallest fruitlets of the window are 4.5 mm across.
+#: 4 mm lies between the two. (2) is what keeps anchors right; (1) only sets how many pairs they
+#: cover (fruit that sway more are left to the network). The Hungarian baseline's gate (8 mm) is
+#: wider than (2): it also pairs a fruit with its neighbour when its own partner is missing.
+ANCHOR_GATE_M = 0.004

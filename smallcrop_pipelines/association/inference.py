@@ -9,6 +9,14 @@ apart, kept by the :data:`PAIR_RULES` rule: by default when at least one of the 
 in the cluster (the network is trained on cluster fruitlets only, so it has no opinion on pairs of
 two others).
 
+Geometric anchors (``anchor_gate_m > 0``; ``gnn+anchors`` in the benchmark): the Hungarian
+baseline (:func:`~smallcrop_pipelines.fruitlets.association.hungarian_match`, the one
+implementation) run with a tight gate (:data:`~smallcrop_pipelines.association.ANCHOR_GATE_M`,
+derived there) gives pairs whose two centres are so close that they can only be one fruit; with
+``anchor_mode`` ``"fill"`` (:data:`ANCHOR_MODES`) these are accepted first and the network's mutual
+best pairs are searched among the remaining detections only; with ``"veto"`` the network's pairs
+are kept unless they contradict an anchor (no anchor is added).
+
 :func:`matcher_for` caches one matcher per (weights file, checksum, device) in the process.
 """
 
@@ -16,6 +24,7 @@ from __future__ import annotations
 
 import threading
 import weakref
+from collections.abc import Sequence
 from functools import lru_cache
 from pathlib import Path
 
@@ -26,7 +35,7 @@ from smallcrop_pipelines.association import DEFAULT_MATCH_THRESHOLD, DEFAULT_PAI
 from smallcrop_pipelines.association.features import NodeArrays, observation_nodes
 from smallcrop_pipelines.association.gnn import AttentionalAssociationNet, mutual_matches
 from smallcrop_pipelines.association.train import collate, file_sha256, load_weights, resolve_device
-from smallcrop_pipelines.fruitlets.association import CaptureObservation
+from smallcrop_pipelines.fruitlets.association import CaptureObservation, hungarian_match
 
 #: Which mutual-best pairs are kept: "all" (any class, the default: a detector's cluster class is
 #: often wrong — the classical segmenter puts ~16 % of the cluster's fruit out of it — and the
@@ -39,6 +48,10 @@ PAIR_RULES = ("either", "both", "all")
 #: gate: the Hungarian baseline's is 8 mm; fruit hang 1–2 cm apart and move a few mm a day).
 DEFAULT_GATE_M = 0.03
 
+#: How anchors and network pairs combine: "fill" (anchors first, the network's mutual best among
+#: the rest) or "veto" (the network's pairs, minus those that contradict an anchor).
+ANCHOR_MODES = ("fill", "veto")
+
 
 def select_pairs(
     log_p: np.ndarray,
@@ -50,23 +63,42 @@ def select_pairs(
     threshold: float,
     rule: str = DEFAULT_PAIR_RULE,
     gate_m: float = DEFAULT_GATE_M,
+    anchors: Sequence[tuple[int, int]] | None = None,
+    anchor_mode: str = "fill",
 ) -> list[tuple[int, int]]:
     """Detection pairs from ``log P̄``: mutual best fruitlet nodes above ``threshold`` kept by
-    ``rule`` (:data:`PAIR_RULES`) whose centres, when known, are within ``gate_m`` (``<= 0``: no gate)."""
+    ``rule`` (:data:`PAIR_RULES`) whose centres, when known, are within ``gate_m`` (``<= 0``: no gate).
+
+    Args:
+        anchors: one-to-one detection pairs that hold whatever the network says (the tight-gate
+            Hungarian pairs); None or empty: the network alone.
+        anchor_mode: :data:`ANCHOR_MODES`. ``"fill"``: the anchors, then the network's mutual best
+            pairs among the detections no anchor holds. ``"veto"``: the network's pairs except
+            those that pair an anchored detection with another than its anchor partner.
+    """
     if rule not in PAIR_RULES:
         raise ValueError(f"rule must be one of {PAIR_RULES} (got {rule!r})")
+    if anchor_mode not in ANCHOR_MODES:
+        raise ValueError(f"anchor_mode must be one of {ANCHOR_MODES} (got {anchor_mode!r})")
+    anchors = [(int(a), int(b)) for a, b in anchors or ()]
+    partner_a, partner_b = dict(anchors), {b: a for a, b in anchors}
+    if len(partner_a) != len(anchors) or len(partner_b) != len(anchors):
+        raise ValueError("anchors must be one-to-one")
+    rows, cols = na.detection >= 0, nb.detection >= 0
+    if anchors and anchor_mode == "fill":
+        rows = rows & ~np.isin(na.detection, list(partner_a))
+        cols = cols & ~np.isin(nb.detection, list(partner_b))
     found = mutual_matches(
-        torch.from_numpy(np.asarray(log_p)),
-        threshold,
-        torch.from_numpy(na.detection >= 0),
-        torch.from_numpy(nb.detection >= 0),
+        torch.from_numpy(np.asarray(log_p)), threshold, torch.from_numpy(rows), torch.from_numpy(cols)
     )
-    out = []
+    out = sorted(anchors) if anchor_mode == "fill" else []
     for i, j, _ in found:
         ia, ib = bool(na.in_cluster[i]), bool(nb.in_cluster[j])
         if (rule == "both" and not (ia and ib)) or (rule == "either" and not (ia or ib)):
             continue
         da, db = int(na.detection[i]), int(nb.detection[j])
+        if partner_a.get(da, db) != db or partner_b.get(db, da) != da:
+            continue  # contradicts an anchor ("veto"; in "fill" anchored nodes are masked out)
         if gate_m > 0 and centres_a is not None and centres_b is not None:
             ca, cb = np.asarray(centres_a[da]), np.asarray(centres_b[db])
             if np.all(np.isfinite(ca)) and np.all(np.isfinite(cb)) and np.linalg.norm(ca - cb) > gate_m:
@@ -85,12 +117,17 @@ class GNNMatcher:
         threshold: float = DEFAULT_MATCH_THRESHOLD,
         rule: str = DEFAULT_PAIR_RULE,
         gate_m: float = DEFAULT_GATE_M,
+        anchor_gate_m: float = 0.0,
+        anchor_mode: str = "fill",
         device: str = "cpu",
         info: dict | None = None,
         sha256: str | None = None,
         threads: int | None = 1,
     ) -> None:
         """Args:
+        anchor_gate_m: gate of the geometric anchors (tight-gate Hungarian pairs, metres; 0: none;
+            :data:`~smallcrop_pipelines.association.ANCHOR_GATE_M` is the derived value);
+            ``anchor_mode``: :data:`ANCHOR_MODES`.
         threads: torch CPU threads for one forward pass (None: torch's setting). The graphs are
             tiny: one thread is the fastest, and on a shared machine extra threads mostly wait
             (measured: ~15 ms per pair with one thread, 10–30× more with two under load).
@@ -102,6 +139,10 @@ class GNNMatcher:
             raise ValueError(f"rule must be one of {PAIR_RULES} (got {rule!r})")
         self.rule = rule
         self.gate_m = float(gate_m)
+        if anchor_mode not in ANCHOR_MODES:
+            raise ValueError(f"anchor_mode must be one of {ANCHOR_MODES} (got {anchor_mode!r})")
+        self.anchor_gate_m = float(anchor_gate_m)
+        self.anchor_mode = anchor_mode
         self.threads = threads
         self.info = info or {}
         self.sha256 = sha256
@@ -153,21 +194,28 @@ class GNNMatcher:
         threshold: float | None = None,
         rule: str | None = None,
         gate_m: float | None = None,
+        anchor_gate_m: float | None = None,
+        anchor_mode: str | None = None,
     ) -> list[tuple[int, int]]:
         """Pairs (detection id in ``previous``, detection id in ``current``).
 
         Mutual best pairs of fruitlet nodes with ``P`` above the threshold, kept by ``rule``
         (:data:`PAIR_RULES`), whose tag-frame centres, where both are known, are at most ``gate_m``
-        apart (None: the matcher's settings).
+        apart; with ``anchor_gate_m > 0`` combined with the Hungarian pairs within that gate as
+        ``anchor_mode`` says (:func:`select_pairs`). None: the matcher's settings.
         """
         rule = self.rule if rule is None else rule
+        anchor_gate_m = self.anchor_gate_m if anchor_gate_m is None else float(anchor_gate_m)
+        anchor_mode = self.anchor_mode if anchor_mode is None else anchor_mode
+        anchors = self.anchors(previous, current, anchor_gate_m)
+        alone = anchors if anchor_mode == "fill" else []  # what is matched without the network
         na, nb = self.nodes(previous), self.nodes(current)
         if not ((na.detection >= 0).any() and (nb.detection >= 0).any()):
-            return []
+            return alone
         if rule == "both" and not (na.in_cluster.any() and nb.in_cluster.any()):
-            return []
+            return alone
         if rule == "either" and not (na.in_cluster.any() or nb.in_cluster.any()):
-            return []
+            return alone
         log_p, na, nb = self.log_assignment(previous, current)
         return select_pairs(
             log_p,
@@ -178,7 +226,16 @@ class GNNMatcher:
             threshold=self.threshold if threshold is None else float(threshold),
             rule=rule,
             gate_m=self.gate_m if gate_m is None else float(gate_m),
+            anchors=anchors,
+            anchor_mode=anchor_mode,
         )
+
+    @staticmethod
+    def anchors(
+        previous: CaptureObservation, current: CaptureObservation, gate_m: float
+    ) -> list[tuple[int, int]]:
+        """The geometric anchors: the Hungarian baseline's pairs within ``gate_m`` (none when ``<= 0``)."""
+        return hungarian_match(previous, current, gate_m=gate_m) if gate_m > 0 else []
 
     __call__ = match
 

@@ -7,7 +7,9 @@ asset turns its pairwise matches into tracks with
 
 * :class:`HungarianAssociator`: minimum-distance matching of tag-relative 3-D centres with a gate.
 * :class:`AttentionalAssociator` (``gnn``): the attentional graph neural network of thesis §5.2.4
-  (:mod:`smallcrop_pipelines.association`), with the project's shipped weights by default.
+  (:mod:`smallcrop_pipelines.association`), with the project's shipped weights by default; with
+  ``anchors: fill`` (``gnn+anchors`` in the benchmark) combined with the Hungarian pairs within a
+  tight gate (:data:`~smallcrop_pipelines.association.ANCHOR_GATE_M`), which it accepts first.
 """
 
 from __future__ import annotations
@@ -18,8 +20,8 @@ from typing import Any, ClassVar, Literal
 import dagster as dg
 from pydantic import Field
 
+from smallcrop_pipelines.association import ANCHOR_GATE_M, DEFAULT_PAIR_RULE
 from smallcrop_pipelines.association import DEFAULT_MATCH_THRESHOLD as DEFAULT_GNN_THRESHOLD
-from smallcrop_pipelines.association import DEFAULT_PAIR_RULE
 from smallcrop_pipelines.association import DEFAULT_WEIGHTS as DEFAULT_GNN_WEIGHTS
 from smallcrop_pipelines.fruitlets.association import DEFAULT_GATE_M, CaptureObservation, hungarian_match
 
@@ -91,6 +93,19 @@ class AttentionalAssociator(FruitletAssociator):
         ge=0.0,
         description="Pairs whose tag-frame centres are farther apart never match (metres; 0: no gate).",
     )
+    anchors: Literal["off", "fill", "veto"] = Field(
+        default="off",
+        description=(
+            "Geometric anchors: the Hungarian pairs within anchor_gate_m. 'fill': accepted first, the "
+            "network's mutual best pairs among the remaining detections; 'veto': the network's pairs "
+            "minus those that contradict an anchor; 'off': the network alone."
+        ),
+    )
+    anchor_gate_m: float = Field(
+        default=ANCHOR_GATE_M,
+        gt=0.0,
+        description="Gate of the anchors (metres, tag frame; the default is derived from the rig and crop).",
+    )
     device: str = Field(default="auto", description='"auto" (CUDA when available), "cpu", "cuda", ...')
 
     def _matcher(self) -> Any:
@@ -100,7 +115,13 @@ class AttentionalAssociator(FruitletAssociator):
 
     def match(self, previous: CaptureObservation, current: CaptureObservation) -> list[tuple[int, int]]:
         return self._matcher().match(
-            previous, current, threshold=self.match_threshold, rule=self.pair_rule, gate_m=self.gate_m
+            previous,
+            current,
+            threshold=self.match_threshold,
+            rule=self.pair_rule,
+            gate_m=self.gate_m,
+            anchor_gate_m=0.0 if self.anchors == "off" else self.anchor_gate_m,
+            anchor_mode="fill" if self.anchors == "off" else self.anchors,
         )
 
     def describe(self) -> dict[str, Any]:
@@ -112,6 +133,8 @@ class AttentionalAssociator(FruitletAssociator):
             "match_threshold": self.match_threshold,
             "pair_rule": self.pair_rule,
             "gate_m": self.gate_m,
+            "anchors": self.anchors,
+            **({"anchor_gate_m": self.anchor_gate_m} if self.anchors != "off" else {}),
             "device": str(matcher.device),
         }
 

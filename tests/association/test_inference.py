@@ -48,3 +48,66 @@ def test_threshold_and_centre_gate():
     assert select_pairs(log_p, na, nb, centres_a, centres_b, threshold=0.2, gate_m=0) == [(0, 0), (1, 1)]
     with pytest.raises(ValueError, match="rule must be one of"):
         select_pairs(log_p, na, nb, None, None, threshold=0.2, rule="some")
+
+
+# --------------------------------------------------------------------------- geometric anchors
+
+
+def test_an_anchor_overrides_a_wrong_network_match_and_the_network_fills_in_the_rest():
+    na, nb = nodes([True, True]), nodes([True, True])
+    # the network pairs detection 0 with 1 (wrong) and would give detection 1 to detection 1 next
+    log_p = log_p_of({(1, 2): 0.7, (2, 2): 0.5, (2, 1): 0.1}, 3, 3)
+    assert select_pairs(log_p, na, nb, None, None, threshold=0.2) == [(0, 1)]
+    # the tight-gate Hungarian pair (0, 0) holds; detection 1 is searched among the rest only
+    assert select_pairs(log_p, na, nb, None, None, threshold=0.2, anchors=[(0, 0)]) == [(0, 0), (1, 1)]
+    # "veto" drops the contradicting network pair and adds nothing
+    assert select_pairs(log_p, na, nb, None, None, threshold=0.2, anchors=[(0, 0)], anchor_mode="veto") == []
+    # a network pair that agrees with the anchor survives the veto
+    agree = log_p_of({(1, 1): 0.8, (2, 2): 0.6}, 3, 3)
+    assert select_pairs(agree, na, nb, None, None, threshold=0.2, anchors=[(0, 0)], anchor_mode="veto") == [
+        (0, 0),
+        (1, 1),
+    ]
+    with pytest.raises(ValueError, match="anchor_mode must be one of"):
+        select_pairs(log_p, na, nb, None, None, threshold=0.2, anchors=[(0, 0)], anchor_mode="some")
+    with pytest.raises(ValueError, match="one-to-one"):
+        select_pairs(log_p, na, nb, None, None, threshold=0.2, anchors=[(0, 0), (1, 0)])
+
+
+def _observation(centres_mm: list[tuple[float, float, float]], day: int):
+    import datetime as dt
+
+    from smallcrop_pipelines.fruitlets.association import CaptureObservation
+    from smallcrop_pipelines.fruitlets.detections import FruitletDetection
+
+    dets = [FruitletDetection(np.ones((3, 3), bool), (10 * k, 0), 0.9, True) for k in range(len(centres_mm))]
+    return CaptureObservation(
+        day=dt.date(2024, 5, day),
+        capture="c",
+        tag_id=1,
+        detections=dets,
+        centres_tag_m=np.array(centres_mm, dtype=float) / 1000.0,
+    )
+
+
+def test_the_matcher_anchors_tight_hungarian_pairs_and_the_network_matches_what_the_gate_misses():
+    from smallcrop_pipelines.association.gnn import AttentionalAssociationNet, GNNConfig
+    from smallcrop_pipelines.association.inference import GNNMatcher
+    from smallcrop_pipelines.fruitlets.association import hungarian_match
+
+    # fruit 0 stayed (1 mm: inside the 4 mm anchor gate); fruit 1 swung 10 mm (outside even the
+    # Hungarian baseline's 8 mm gate); fruit 2 of the earlier capture fell off
+    previous = _observation([(0, 0, 0), (12, 0, 0), (0, 15, 0)], 18)
+    current = _observation([(1, 0, 0), (22, 0, 0)], 21)
+    na, nb = nodes([True, True, True]), nodes([True, True])
+    # the network is wrong about fruit 0 (pairs it with fruit 1's detection) and would pair fruit 1
+    log_p = log_p_of({(1, 2): 0.7, (2, 2): 0.5, (3, 1): 0.1}, 4, 3)
+    matcher = GNNMatcher(AttentionalAssociationNet(GNNConfig(dim=32, heads=4, layers=2)), anchor_gate_m=0.004)
+    matcher.nodes = lambda obs: na if obs is previous else nb
+    matcher.log_assignment = lambda a, b: (log_p, na, nb)
+
+    assert hungarian_match(previous, current) == [(0, 0)]  # the baseline misses fruit 1
+    assert matcher.match(previous, current, anchor_gate_m=0.0) == [(0, 1)]  # the network alone: wrong
+    assert matcher.anchors(previous, current, 0.004) == [(0, 0)]
+    assert matcher.match(previous, current) == [(0, 0), (1, 1)]  # both right
+    assert matcher.match(previous, current, anchor_mode="veto") == []

@@ -69,11 +69,13 @@ def test_against_an_empty_capture_everything_goes_to_the_dustbin(labelled_captur
         assert matcher.match(a, b) == []
 
 
-def test_the_gnn_resource_tracks_a_simulated_cluster(labelled_captures):
-    assoc = ASSOCIATION_BACKENDS["gnn"](device="cpu")
+@pytest.mark.parametrize("anchors", ["off", "fill"])
+def test_the_gnn_resource_tracks_a_simulated_cluster(labelled_captures, anchors):
+    assoc = ASSOCIATION_BACKENDS["gnn"](device="cpu", anchors=anchors)
     assert isinstance(assoc, AttentionalAssociator) and assoc.needs_pixels
     info = assoc.describe()
     assert info["name"] == "gnn" and info["sha256"] == file_sha256(DEFAULT_WEIGHTS)
+    assert info["anchors"] == anchors
     first, second = labelled_captures
     tracks = build_tracks([second.obs, first.obs], assoc.match)
     fruit_track = {}
