@@ -14,9 +14,14 @@ Run ``.venv/bin/python benchmarks/detection.py [--seeds 101,202] [--clusters 6] 
 3. builds a ``fruitlet_sizes``-like frame and scores it with
    :mod:`smallcrop_pipelines.evaluation.fruitlets` (the matching the real benchmark uses).
 
+``--explain`` lists each missed target fruit with the furthest stage a blob candidate at its centre
+reached in the segmenter (``segment_fruitlets(..., explain=[])``, its
+:data:`~smallcrop_pipelines.fruitlets.classical.EXPLAIN_STAGES`) and the values checked there, and
+counts the misses per stage.
+
 ``--compare`` also runs the committed (``git show HEAD:``) version of the classical module on the
 same captures in the same process and prints both rows and the speed ratio. Never develop on
-the held-out seed 52021 (``benchmarks/fruitlets.py``) or the association test seeds 9000–9101.
+the held-out seed 52021 (``benchmarks/fruitlets.py``) or the association evaluation seeds 9000–9199.
 """
 
 from __future__ import annotations
@@ -50,7 +55,7 @@ from smallcrop_pipelines.fruitlets.tags import TagDetection  # noqa: E402
 
 CACHE = Path("/tmp/det_cache")
 DAYS = ("2021-05-18", "2021-05-21", "2021-05-23", "2021-05-25")  # thesis days 1, 4, 6, 8
-FORBIDDEN = {52_021, *range(9000, 9102)}
+FORBIDDEN = {52_021, *range(9000, 9200)}
 
 
 def _days(n: int) -> list[str]:
@@ -206,6 +211,53 @@ def line(name: str, seed: object, n_caps: int, m: dict, ms: float) -> str:
     )
 
 
+def explain_misses(joined: pd.DataFrame, truth: pd.DataFrame, records: list[dict], seed: int) -> list[dict]:
+    """Per missed target fruit of ``joined`` (one seed): the furthest segmenter stage reached by a
+    candidate centred on it (within 0.6 of its radius) at a radius 0.5–2× its own."""
+    from smallcrop_pipelines.fruitlets.classical import EXPLAIN_STAGES, segment_fruitlets
+
+    order = {s: i for i, s in enumerate(EXPLAIN_STAGES)}
+    by_capture = {(r["day"], f"{seed}_{r['capture']}"): r for r in records}
+    misses = joined[joined["target"] & joined["detection_id"].isna()]
+    where = truth[["day", "capture", "fruit_id", "u_px", "v_px"]].astype({"day": str, "fruit_id": "Int64"})
+    misses = misses.astype({"day": str}).merge(where, on=["day", "capture", "fruit_id"], how="left")
+    out = []
+    for (day, capture), group in misses.groupby(["day", "capture"]):
+        rec = by_capture[(str(day), capture)]
+        log: list[dict] = []
+        segment_fruitlets(rec["left"], rec["disparity"], rec["rig"], rec["tag"], explain=log)
+        for _, m in group.iterrows():
+            u, v = float(m["u_px"]), float(m["v_px"])
+            d = rec["disparity"]
+            y0, x0 = int(round(v)), int(round(u))
+            win = d[max(0, y0 - 3) : y0 + 4, max(0, x0 - 3) : x0 + 4]
+            disp = float(np.nanmax(win)) if np.isfinite(win).any() else math.nan
+            r_px = 0.5 * float(m["diameter_mm_truth"]) / 1000 * disp / rec["rig"].baseline_m
+            near = [
+                e
+                for e in log
+                if math.hypot(e["x"] - u, e["y"] - v) < max(4.0, 0.6 * r_px)
+                and (not math.isfinite(r_px) or 0.5 * r_px <= e["r"] <= 2.0 * r_px)
+            ]
+            best = max(near, key=lambda e: order[e["stage"]]) if near else None
+            detail = {k: v for k, v in (best or {}).items() if k not in ("stage", "x", "y")}
+            out.append(
+                {
+                    "seed": seed,
+                    "day": day,
+                    "capture": capture,
+                    "fruit_id": int(m["fruit_id"]),
+                    "diameter_mm": float(m["diameter_mm_truth"]),
+                    "visible": float(m["visible_fraction"]),
+                    "r_px": r_px,
+                    "disparity_px": disp,
+                    "stage": best["stage"] if best else "no blob candidate",
+                    "detail": ", ".join(f"{k}={v:.3g}" for k, v in detail.items()),
+                }
+            )
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", default="101,202,303,404")
@@ -214,10 +266,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--compare", action="store_true", help="also run the HEAD version, side by side")
     ap.add_argument("--limit", type=int, default=None, help="at most this many captures per seed")
     ap.add_argument("--dump", default=None, help="write the joined match frame (CSV) here")
+    ap.add_argument("--explain", action="store_true", help="why each missed target fruit was missed")
     args = ap.parse_args(argv)
     seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
     if FORBIDDEN & set(seeds):
-        ap.error("seeds 52021 and 9000-9101 are held out; use development seeds")
+        ap.error("seeds 52021 and 9000-9199 are held out; use development seeds")
 
     from smallcrop_pipelines.fruitlets import classical
 
@@ -226,7 +279,7 @@ def main(argv: list[str] | None = None) -> int:
         versions["main"] = head_module().segment_fruitlets
     all_sizes = {k: [] for k in versions}
     all_truth, all_times = [], {k: [] for k in versions}
-    joined_all = []
+    joined_all, explained = [], []
     baseline = None
     print(HEADER)
     for seed in seeds:
@@ -244,6 +297,8 @@ def main(argv: list[str] | None = None) -> int:
             m, joined = score(sizes, truth, baseline)
             if name == "new":
                 joined_all.append(joined.assign(seed=seed))
+                if args.explain:
+                    explained += explain_misses(joined, truth, records, seed)
             all_sizes[name].append(sizes)
             all_times[name] += times
             print(line(name, seed, len(records), m, 1000 * float(np.mean(times))), flush=True)
@@ -259,6 +314,13 @@ def main(argv: list[str] | None = None) -> int:
             f"speed: new {1000 * means['new']:.0f} ms vs main {1000 * means['main']:.0f} ms per capture "
             f"-> {means['main'] / means['new']:.1f}x faster"
         )
+    if args.explain:
+        table = pd.DataFrame(explained)
+        if len(table):
+            print("\nmissed target fruit, the furthest stage a candidate on it reached:")
+            print(table.to_string(index=False, float_format=lambda v: f"{v:.3g}"))
+            print("\nmisses per stage:")
+            print(table["stage"].value_counts().to_string())
     if args.dump:
         pd.concat(joined_all, ignore_index=True).to_csv(args.dump, index=False)
     return 0

@@ -352,6 +352,7 @@ def report(result, days: list[dt.date], timing: dict[str, float], steps: dict[st
                 g.abscise_percent_vision,
                 g.abscise_percent_truth,
                 g.abscise_diff_points,
+                sampling_error_points(g.abscise_percent_truth, g.n_fruitlets_vision),
             ]
         )
     out.append(
@@ -365,9 +366,15 @@ def report(result, days: list[dt.date], timing: dict[str, float], steps: dict[st
                 "vision AP %",
                 "truth AP %",
                 "AP diff (points)",
+                "sampling s.e. (points)",
             ],
             rows,
         )
+    )
+    out.append(
+        "\nSampling s.e.: the standard error of an abscise percent counted on `vision n` fruit drawn at "
+        "random from fruit whose rate is the truth's, `100 √(p (1 − p) / n)`: the scatter that no "
+        "sizing can remove at that many fruit (the 2-point target is below it on this season).\n"
     )
     out.append(
         f"\nThesis {THESIS_5_3[0]}: CVSP MFG {THESIS_5_3[1]} mm vs CM {THESIS_5_3[2]} mm, AP {THESIS_5_3[3]} % vs "
@@ -511,6 +518,18 @@ def versions() -> str:
         f"Python {platform.python_version()}, numpy {numpy.__version__}, OpenCV {cv2.__version__}, "
         f"Dagster {dagster.__version__}, DuckDB {duckdb.__version__}; commit {commit}"
     )
+
+
+def sampling_error_points(truth_percent: float, n: int) -> float:
+    """Binomial standard error (percentage points) of a percentage counted on ``n`` fruit whose
+    true rate is ``truth_percent``; NaN without fruit or rate."""
+    try:
+        p, n = float(truth_percent) / 100.0, int(n)
+    except (TypeError, ValueError):
+        return float("nan")
+    if not (n > 0 and 0.0 <= p <= 1.0):
+        return float("nan")
+    return 100.0 * math.sqrt(p * (1.0 - p) / n)
 
 
 def main(argv: list[str] | None = None) -> int:

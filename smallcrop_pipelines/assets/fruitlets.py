@@ -203,7 +203,8 @@ def fruitlet_sizes(context: dg.AssetExecutionContext, arrays: ArrayStoreResource
 
     ``diameter_mm = minor_px · Z / fx`` with ``Z`` the depth of the largest disparity in a square
     window at the fruit centre (:mod:`smallcrop_pipelines.fruitlets.sizing`). Extra columns:
-    ``capture_key``, ``outcome`` (why ``diameter_mm`` is NULL), ``n_fit_points`` and the fruit
+    ``capture_key``, ``outcome`` (why ``diameter_mm`` is NULL), ``n_fit_points``, ``outline_seen`` (the
+    share of the outline seen unoccluded: under 0.8 the fruit is not sized) and the fruit
     centre in the cluster tag's frame ``x_tag_m, y_tag_m, z_tag_m`` (for association: the median
     3-D point of the mask, :func:`~smallcrop_pipelines.fruitlets.centres.fruit_centre_camera`). The
     capture's row in ``fruitlet_captures`` says what happened to it. A batch of captures writes
@@ -296,6 +297,7 @@ _SIZE_COLUMNS = (
     "capture_key",
     "outcome",
     "n_fit_points",
+    "outline_seen",
     "x_tag_m",
     "y_tag_m",
     "z_tag_m",

@@ -59,6 +59,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import partial
 
 import cv2
 import numpy as np
@@ -464,8 +465,16 @@ def _depth_bump(
     return float(np.median(centre) - np.median(rim)), float(fruit_d * dz / (z + dz)), valid
 
 
-def _select(cands: np.ndarray, disparity: np.ndarray, d_far: float, d_near: float, p: ClassicalParams):
-    """Indices of the candidates worth tracing, in candidate order.
+def _select(
+    cands: np.ndarray,
+    disparity: np.ndarray,
+    d_far: float,
+    d_near: float,
+    p: ClassicalParams,
+    explain: list | None = None,
+):
+    """Indices of the candidates worth tracing, in candidate order (``explain``: see
+    :func:`segment_fruitlets`).
 
     A candidate close to an earlier one at a similar scale adds nothing (the boundary search
     spans 0.5 r .. 1.9 r around a centre the ellipse re-estimates). One whose centre square
@@ -498,6 +507,8 @@ def _select(cands: np.ndarray, disparity: np.ndarray, d_far: float, d_near: floa
         if not dup:
             grid.setdefault((int(x // cell), int(y // cell)), []).append(j)
             keep.append(j)
+        elif explain is not None:
+            _why(explain, "duplicate", x, y, r)
     keep = np.array(keep, dtype=int)
     if not len(keep):
         return keep
@@ -514,7 +525,44 @@ def _select(cands: np.ndarray, disparity: np.ndarray, d_far: float, d_near: floa
     # the centre's largest disparity lies in the band <=> some in the band, none above it
     centre_ok = (n_valid == 0) | ((n_band > 0) & (n_above == 0))
     wide_ok = _box_counts(band_i, kx, ky, np.ceil(1.9 * kr).astype(int)) > 0
+    if explain is not None:
+        for x, y, r, c_ok, w_ok in zip(kx, ky, kr, centre_ok, wide_ok, strict=True):
+            if not c_ok:
+                _why(explain, "centre off the cluster's depth", x, y, r)
+            elif not w_ok:
+                _why(explain, "no disparity at the cluster's depth", x, y, r)
     return keep[centre_ok & wide_ok]
+
+
+#: The stages of :func:`segment_fruitlets` at which a blob candidate can be dropped, in pipeline
+#: order (an ``explain`` record names one of them; "kept" for a detection in the result).
+EXPLAIN_STAGES = (
+    "duplicate",
+    "centre off the cluster's depth",
+    "no disparity at the cluster's depth",
+    "inner disc outside the image",
+    "too few edges (coarse pass)",
+    "fruit off the cluster's depth",
+    "too few unoccluded edges",
+    "no ellipse",
+    "not round (axis ratio)",
+    "diameter out of range",
+    "ellipse off the candidate",
+    "low score",
+    "centre already taken",
+    "mask too small",
+    "too little valid disparity",
+    "depth bump not a sphere's",
+    "weak outline without a sphere's bump",
+    "nested in a better fruit",
+    "too large for its cluster",
+    "kept",
+)
+
+
+def _why(explain: list, stage: str, x: float, y: float, r: float, **values: float) -> None:
+    """Append one ``explain`` record (see :func:`segment_fruitlets`)."""
+    explain.append({"stage": stage, "x": float(x), "y": float(y), "r": float(r), **values})
 
 
 def segment_fruitlets(
@@ -523,6 +571,7 @@ def segment_fruitlets(
     rig: StereoRig,
     tag: TagDetection,
     params: ClassicalParams | None = None,
+    explain: list | None = None,
 ) -> list[ClassicalFruit]:
     """Detect and segment the fruitlets of one capture (see the module docstring).
 
@@ -531,6 +580,12 @@ def segment_fruitlets(
         disparity: (H, W) float32 px, NaN invalid.
         rig: the rectified rig.
         tag: the capture's cluster tag.
+        params: settings (default :class:`ClassicalParams`).
+        explain: when a list, one record per blob candidate is appended to it, ``{"stage", "x",
+            "y", "r", ...}``: the :data:`EXPLAIN_STAGES` entry at which it was dropped (or "kept"),
+            its centre and radius (px) and the values checked at that stage. For answering "why
+            was this fruit not found?" (``benchmarks/detection.py --explain``); the detections
+            are the same with or without it.
 
     Returns:
         Fruits best score first; their masks do not overlap.
@@ -553,7 +608,7 @@ def segment_fruitlets(
     radii = r_min * p.scale_step ** np.arange(n_scales)
     cands = _candidates(grey, radii, p.min_blob, tmask)
     d_near, d_far = rig.disparity_px(z_near), rig.disparity_px(z_far)
-    sel = _select(cands, disparity, d_far, d_near, p)
+    sel = _select(cands, disparity, d_far, d_near, p, explain)
 
     # trace all selected candidates, one batch per scale
     # (a coarse pass on every third ray first: most blobs of leaf or backdrop texture have an
@@ -565,6 +620,11 @@ def segment_fruitlets(
         xs, ys = cands[js, 0], cands[js, 1]
         tr, ref = _trace(features, disparity, xs, ys, float(r), p, (h, w), rays=coarse_rays, step=1.0)
         go = tr.ok & ((~tr.occluded).mean(axis=1) >= p.coarse_unoccluded)
+        if explain is not None:
+            for x, y, ok, g in zip(xs, ys, tr.ok, go, strict=True):
+                if not g:
+                    stage = "too few edges (coarse pass)" if ok else "inner disc outside the image"
+                    _why(explain, stage, x, y, r)
         if not go.any():
             continue
         js, xs, ys = js[go], xs[go], ys[go]
@@ -592,13 +652,20 @@ def segment_fruitlets(
             tr.fruit_d[row],
         )
         fruit_d = float(fruit_d)
+        why = partial(_why, explain, x=x, y=y, r=r) if explain is not None else None
         if np.isfinite(fruit_d) and not (d_far <= fruit_d <= d_near * 1.05):
+            if why:
+                why("fruit off the cluster's depth", disparity_px=fruit_d)
             continue  # not at the cluster's depth (background, or in front of the camera's band)
         free = ~occluded
         if free.mean() < p.min_unoccluded:
+            if why:
+                why("too few unoccluded edges", unoccluded=float(free.mean()))
             continue
         e = _fit_ellipse(boundary[free])
         if e is None:
+            if why:
+                why("no ellipse")
             continue
         res = _ellipse_radial_residual(e, boundary)
         # off the ellipse by more than edge noise and a fruitlet's out-of-roundness: an occluder
@@ -612,12 +679,18 @@ def segment_fruitlets(
         (ecx, ecy), (ea, eb), _ = e
         major, minor = max(ea, eb), min(ea, eb)
         if minor / major < p.min_axis_ratio:
+            if why:
+                why("not round (axis ratio)", axis_ratio=minor / major)
             continue
         z = rig.depth_m(fruit_d) if np.isfinite(fruit_d) else z_tag
         d_mm = minor * z / rig.fx * 1000.0
         if not (p.min_diameter_mm <= d_mm <= p.max_diameter_mm):
+            if why:
+                why("diameter out of range", diameter_mm=d_mm)
             continue
         if math.hypot(ecx - x, ecy - y) > 0.5 * minor:
+            if why:
+                why("ellipse off the candidate", shift_px=math.hypot(ecx - x, ecy - y))
             continue
         rms = float(np.sqrt(np.mean(res[free] ** 2))) / (0.5 * minor)
         score = float(
@@ -626,6 +699,8 @@ def segment_fruitlets(
             * (1 - math.exp(-float(np.median(strength[free])) / (2 * p.min_edge_step)))
         )
         if score < min(p.min_score, p.min_score_sphere):
+            if why:
+                why("low score", score=score, rms=rms, unoccluded=float(free.mean()))
             continue
         scored.append((score, j, boundary, free, e, minor, fruit_d))
 
@@ -634,8 +709,11 @@ def segment_fruitlets(
     # ones (below min_score, kept on a sphere's bump only) after all others, so they take nothing
     scored.sort(key=lambda s: s[0] < p.min_score)
     for score, j, boundary, free, e, minor, fruit_d in scored:
-        x, y = cands[j, 0], cands[j, 1]
+        x, y, r = cands[j, 0], cands[j, 1], cands[j, 2]
+        why = partial(_why, explain, x=x, y=y, r=r, score=score) if explain is not None else None
         if taken[int(round(y)), int(round(x))]:
+            if why:
+                why("centre already taken")
             continue
         (ecx, ecy), _, _ = e
         # the mask, drawn in a box around the fruit only
@@ -653,6 +731,8 @@ def segment_fruitlets(
             with np.errstate(invalid="ignore"):
                 mask &= ~(disparity[box] > fruit_d + p.occluder_margin_px)
         if mask.sum() < 0.3 * math.pi * (0.5 * minor) ** 2:
+            if why:
+                why("mask too small", area_ratio=float(mask.sum() / (math.pi * (0.5 * minor) ** 2)))
             continue
         ys_, xs_ = np.nonzero(mask)
         y0, x0 = ys_.min(), xs_.min()
@@ -660,24 +740,44 @@ def segment_fruitlets(
         origin = (int(x0 + bx0), int(y0 + by0))
         bump, bump_exp, valid = _depth_bump(disparity, crop, origin, e, fruit_d, rig)
         if np.isfinite(fruit_d) and valid < p.min_valid_disparity:
+            if why:
+                why("too little valid disparity", valid=valid)
             continue  # mostly unmatched: a shadow between fruit or a texture-less backdrop, not a lit fruit
         if np.isfinite(bump) and not (
             p.min_bump_ratio * bump_exp - p.bump_noise_px
             <= bump
             <= p.max_bump_ratio * bump_exp + 8 * p.bump_noise_px
         ):
+            if why:
+                why("depth bump not a sphere's", bump_px=bump, bump_expected_px=bump_exp)
             continue  # flat (leaf, texture) or something in front of its centre: not a fruit
         if score < p.min_score and not (
             np.isfinite(bump) and p.sphere_bump_min * bump_exp <= bump <= p.sphere_bump_max * bump_exp
         ):
+            if why:
+                why("weak outline without a sphere's bump", bump_px=bump, bump_expected_px=bump_exp)
             continue  # a weak outline needs a sphere's depth bump
         taken[box] |= mask
-        det = FruitletDetection(crop, origin, score, False, fit_points=boundary[free].copy())
+        det = FruitletDetection(
+            crop, origin, score, False, fit_points=boundary[free].copy(), outline_seen=float(free.mean())
+        )
         fruits.append(
             (score, ClassicalFruit(det, np.array([ecx, ecy]), boundary, ~free, e, fruit_d, bump, bump_exp))
         )
     fruits.sort(key=lambda s: -s[0])
-    return _classify_clusters(_drop_nested([f for _, f in fruits], rig), disparity, rig, tag, p)
+    found = [f for _, f in fruits]
+    unnested = _drop_nested(found, rig)
+    out = _classify_clusters(unnested, disparity, rig, tag, p)
+    if explain is not None:
+        kept = {(float(f.centre_px[0]), float(f.centre_px[1])) for f in out}
+        unnested_ids = {id(f) for f in unnested}
+        for f in found:
+            if (float(f.centre_px[0]), float(f.centre_px[1])) in kept:
+                stage = "kept"
+            else:
+                stage = "too large for its cluster" if id(f) in unnested_ids else "nested in a better fruit"
+            _why(explain, stage, *f.centre_px, 0.25 * sum(f.ellipse[1]), score=f.detection.score)
+    return out
 
 
 def _sphere(f: ClassicalFruit, rig: StereoRig) -> tuple[np.ndarray, float] | None:
@@ -755,7 +855,9 @@ def _classify_clusters(
         in_cluster = bool(g == groups[nearest]) and (math.isfinite(f.disparity_px) or not placed.any())
         out.append(
             ClassicalFruit(
-                FruitletDetection(det.mask, det.origin, det.score, in_cluster, det.fit_points),
+                FruitletDetection(
+                    det.mask, det.origin, det.score, in_cluster, det.fit_points, det.outline_seen
+                ),
                 f.centre_px,
                 f.boundary_px,
                 f.occluded,

@@ -25,6 +25,9 @@ class FruitletDetection:
         fit_points: optional (K, 2) float image points (x, y) known to lie on the fruit's own
             outline (not on an occluder's edge); the sizing stage fits its ellipse to these when
             given, else to the mask's contour.
+        outline_seen: optional share (0–1) of the fruit's outline that the detector saw
+            unoccluded (the classical segmenter: its rays with an edge of the fruit's own); when
+            ``None`` the sizing stage measures it on the mask's contour against the disparity.
     """
 
     mask: np.ndarray
@@ -32,6 +35,7 @@ class FruitletDetection:
     score: float
     in_cluster: bool
     fit_points: np.ndarray | None = None
+    outline_seen: float | None = None
 
     def __post_init__(self) -> None:
         if self.mask.ndim != 2 or self.mask.dtype != bool:
@@ -40,6 +44,8 @@ class FruitletDetection:
             raise ValueError(f"score must lie in [0, 1] (got {self.score})")
         if self.fit_points is not None and (self.fit_points.ndim != 2 or self.fit_points.shape[1] != 2):
             raise ValueError(f"fit_points must be (K, 2) (got {self.fit_points.shape})")
+        if self.outline_seen is not None and not 0.0 <= float(self.outline_seen) <= 1.0:
+            raise ValueError(f"outline_seen must lie in [0, 1] (got {self.outline_seen})")
 
     @property
     def area_px(self) -> int:
@@ -89,7 +95,8 @@ def pack(detections: Sequence[FruitletDetection]) -> dict[str, np.ndarray]:
     Returns:
         ``origin`` (N, 2) int32 (x0, y0); ``shape`` (N, 2) int32 (h, w); ``score`` (N,) float64;
         ``in_cluster`` (N,) bool; ``mask_bits`` (sum of h·w,) bool, the crops row-major one after
-        another; ``fit_count`` (N,) int32 (-1: no fit points) and ``fit_points`` (sum, 2) float64.
+        another; ``fit_count`` (N,) int32 (-1: no fit points) and ``fit_points`` (sum, 2) float64;
+        ``outline_seen`` (N,) float64 (NaN: not measured by the detector).
     """
     n = len(detections)
     fits = [d.fit_points for d in detections]
@@ -105,6 +112,9 @@ def pack(detections: Sequence[FruitletDetection]) -> dict[str, np.ndarray]:
         "score": np.array([d.score for d in detections], dtype=np.float64),
         "in_cluster": np.array([d.in_cluster for d in detections], dtype=bool),
         "mask_bits": (np.concatenate([d.mask.ravel() for d in detections]) if n else np.zeros(0, dtype=bool)),
+        "outline_seen": np.array(
+            [np.nan if d.outline_seen is None else d.outline_seen for d in detections], dtype=np.float64
+        ),
     }
 
 
@@ -129,6 +139,10 @@ def unpack(arrays: dict[str, np.ndarray]) -> list[FruitletDetection]:
     fit_xy = np.asarray(arrays.get("fit_points", np.zeros((0, 2))), dtype=np.float64).reshape(-1, 2)
     if len(fit_count) != n or int(fit_count.clip(0).sum()) != len(fit_xy):
         raise ValueError("packed detections: fit_count and fit_points do not agree")
+    # (stores written before outline_seen existed have none: measured at sizing)
+    seen = np.asarray(arrays.get("outline_seen", np.full(n, np.nan)), dtype=np.float64)
+    if len(seen) != n:
+        raise ValueError("packed detections: outline_seen differs in length")
     out: list[FruitletDetection] = []
     offset = fit_offset = 0
     for k in range(n):
@@ -144,6 +158,7 @@ def unpack(arrays: dict[str, np.ndarray]) -> list[FruitletDetection]:
                 score=float(score[k]),
                 in_cluster=bool(in_cluster[k]),
                 fit_points=fit,
+                outline_seen=None if np.isnan(seen[k]) else float(seen[k]),
             )
         )
         offset += h * w

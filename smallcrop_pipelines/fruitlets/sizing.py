@@ -20,6 +20,29 @@ boundary — and its minor axis is then not the fruit's diameter (on the simulat
 had size errors of −0.7 ± 1.2 mm against −0.2 ± 0.4 mm for the others). The detection keeps its
 row with ``diameter_mm`` NULL and the reason in ``outcome`` (:data:`FLAT_OUTLINE`), so it is
 still counted and tracked, but gives no size for the growth model.
+
+Nor is a fruit sized whose outline is mostly hidden: at least :data:`MIN_OUTLINE_SEEN` (80 %) of
+it must be seen unoccluded (:data:`OCCLUDED_OUTLINE` otherwise). The share is the detector's own
+(:attr:`FruitletDetection.outline_seen`: the classical segmenter's rays with an edge of the
+fruit's own) or, for a detection without one (a Mask R-CNN or user mask), measured on the mask's
+contour with the occlusion test of thesis §6.4.3 (:func:`contour_occluded`): a contour point is
+an occlusion boundary when the disparity just outside it, along the normal away from the fruit
+centre, is nearer than the fruit; the ellipse is then fitted to the unoccluded contour points
+only, as the thesis does. Why 80 %: an ellipse fitted to a partial outline has to extrapolate the
+hidden part, and where the visible arc ends at an occluder of the fruit's own depth or at a wrong
+boundary its minor axis comes out short. The classical segmenter's size errors on the development
+seasons (seeds 1101, 1202, 1303; 10 clusters × 4 days; target fruit) by share seen: std 0.28 mm
+at ≥ 90 %, 0.30 at 80–90 %, 0.40 at 60–80 %, 0.63 at 50–60 %, 1.2 below. Growth over a few days
+is 1–2 mm, so that noise pushes normal growers under the abscise line (half the MFG). Even with
+the *true* masks, sizing every target fruit at least half visible put the abscise percent of
+Day 4–8 6.5 points above the truth's (16.4 % against 9.9 %), sizing only the fully visible ones
+0.7 points. The cost is selection: fewer fruit are sized (about half), and the fully seen ones
+are not a random sample (a slow grower hidden behind its neighbours drops out), so on one day
+pair the percentage can move either way. Mean absolute error of the abscise percent over all six
+day pairs of a season, every outline against ≥ 80 %: 11.3 → 8.0 points on development seeds
+7101 and 7202 (40 clusters × 4 days each), 10.0 → 6.5 on seeds 1101–1303; on Day 4–8 alone
++7.4 → +10.0 and +13.3 → +0.1 points (``benchmarks/detection.py`` caches these seasons; the
+benchmark season's numbers are in BENCHMARKS.md).
 """
 
 from __future__ import annotations
@@ -40,9 +63,17 @@ WINDOW_FRACTION = 0.5
 MIN_FIT_POINTS = 6
 #: Smallest minor/major axis ratio of a sized fruit's ellipse (module docstring).
 MIN_AXIS_RATIO = 0.8
+#: Smallest share of a sized fruit's outline seen unoccluded (module docstring).
+MIN_OUTLINE_SEEN = 0.8
+#: A contour point is occluded when the disparity just outside it (at these distances along its
+#: outward normal, px) exceeds the fruit's by more than :data:`OCCLUDER_MARGIN_PX` (as the
+#: classical segmenter's rays: ``ClassicalParams.occluder_margin_px``).
+OUTSIDE_PX = (2.0, 3.5, 5.0)
+OCCLUDER_MARGIN_PX = 1.5
 NO_DISPARITY = "no valid disparity at the fruit centre"
 FLAT_OUTLINE = "outline too flat for a fruitlet (partly hidden or cut)"
 NO_OUTLINE = "too few outline points for an ellipse"
+OCCLUDED_OUTLINE = "outline too occluded to size"
 
 
 @dataclass(frozen=True)
@@ -58,6 +89,8 @@ class FruitSize:
     diameter_mm: float
     n_fit_points: int
     outcome: str | None
+    #: Share of the outline seen unoccluded (NaN: not measured).
+    outline_seen: float = float("nan")
 
 
 def outline_points(det: FruitletDetection) -> tuple[np.ndarray, float]:
@@ -69,6 +102,26 @@ def outline_points(det: FruitletDetection) -> tuple[np.ndarray, float]:
         return np.zeros((0, 2)), 1.0
     c = max(contours, key=len).reshape(-1, 2).astype(np.float64)
     return c + np.asarray(det.origin, dtype=np.float64), 1.0
+
+
+def contour_occluded(points: np.ndarray, disparity: np.ndarray, fruit_disparity_px: float) -> np.ndarray:
+    """Which outline ``points`` (K, 2) are occlusion boundaries (thesis §6.4.3): the disparity at
+    :data:`OUTSIDE_PX` along the normal away from the points' centroid exceeds
+    ``fruit_disparity_px`` by more than :data:`OCCLUDER_MARGIN_PX`, or the point is on the image
+    border. With no fruit disparity, only the border counts."""
+    h, w = disparity.shape
+    pts = np.asarray(points, dtype=np.float64)
+    normal = pts - pts.mean(axis=0)
+    normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-9)
+    occluded = (pts[:, 0] < 1) | (pts[:, 1] < 1) | (pts[:, 0] > w - 2) | (pts[:, 1] > h - 2)
+    if not math.isfinite(fruit_disparity_px):
+        return occluded
+    outside = pts[:, None, :] + normal[:, None, :] * np.asarray(OUTSIDE_PX)[None, :, None]
+    xs = np.clip(np.round(outside[..., 0]).astype(int), 0, w - 1)
+    ys = np.clip(np.round(outside[..., 1]).astype(int), 0, h - 1)
+    d = disparity[ys, xs]
+    near = np.max(np.where(np.isfinite(d), d, -np.inf), axis=1)
+    return occluded | (near > fruit_disparity_px + OCCLUDER_MARGIN_PX)
 
 
 def centre_disparity(
@@ -99,14 +152,27 @@ def size_detection(
     *,
     window_fraction: float = WINDOW_FRACTION,
     min_axis_ratio: float = MIN_AXIS_RATIO,
+    min_outline_seen: float = MIN_OUTLINE_SEEN,
 ) -> FruitSize:
-    """Fit the ellipse and compute the diameter of one detection (see the module docstring)."""
+    """Fit the ellipse and compute the diameter of one detection (see the module docstring).
+
+    ``min_outline_seen=0`` sizes every outline however much of it is hidden."""
     pts, correction = outline_points(det)
+    seen = float("nan") if det.outline_seen is None else float(det.outline_seen)
+    if correction and len(pts) >= MIN_FIT_POINTS:  # a mask contour: find its occluded part
+        mask = det.full_mask(disparity.shape)
+        inside = disparity[mask & np.isfinite(disparity)]
+        fruit_d = float(np.percentile(inside, 95)) if inside.size else float("nan")
+        occluded = contour_occluded(pts, disparity, fruit_d)
+        if det.outline_seen is None:
+            seen = float(1.0 - occluded.mean())
+        if (~occluded).sum() >= MIN_FIT_POINTS:
+            pts = pts[~occluded]
     if len(pts) < MIN_FIT_POINTS:
         box = det.box_xyxy
         u, v = 0.5 * (box[0] + box[2]), 0.5 * (box[1] + box[3])
         nan = float("nan")
-        return FruitSize(u, v, nan, nan, nan, nan, nan, len(pts), NO_OUTLINE)
+        return FruitSize(u, v, nan, nan, nan, nan, nan, len(pts), NO_OUTLINE, seen)
     (u, v), (a, b), angle = cv2.fitEllipse(pts.astype(np.float32).reshape(-1, 1, 2))
     major, minor = max(a, b) + correction, min(a, b) + correction
     side = max(3, int(round(window_fraction * minor)) | 1)
@@ -122,14 +188,27 @@ def size_detection(
             float("nan"),
             len(pts),
             NO_DISPARITY,
+            seen,
         )
     diameter = minor * rig.depth_m(d) / rig.fx * 1000.0
     outcome = None
-    if minor < min_axis_ratio * major:
+    if math.isfinite(seen) and seen < min_outline_seen:
+        diameter = float("nan")
+        outcome = f"{OCCLUDED_OUTLINE}: {100 * seen:.0f} % seen < {100 * min_outline_seen:.0f} %"
+    elif minor < min_axis_ratio * major:
         diameter = float("nan")
         outcome = f"{FLAT_OUTLINE}: minor/major {minor / major:.2f} < {min_axis_ratio:.2f}"
     return FruitSize(
-        float(u), float(v), float(major), float(minor), float(angle), d, float(diameter), len(pts), outcome
+        float(u),
+        float(v),
+        float(major),
+        float(minor),
+        float(angle),
+        d,
+        float(diameter),
+        len(pts),
+        outcome,
+        seen,
     )
 
 
@@ -147,4 +226,5 @@ def size_record(det: FruitletDetection, size: FruitSize) -> dict[str, object]:
         "diameter_mm": size.diameter_mm if math.isfinite(size.diameter_mm) else None,
         "outcome": size.outcome,
         "n_fit_points": size.n_fit_points,
+        "outline_seen": size.outline_seen if math.isfinite(size.outline_seen) else None,
     }

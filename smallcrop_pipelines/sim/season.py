@@ -234,7 +234,8 @@ def _growth(
 
 
 def _extra_leaves(scene: Scene, rng: np.random.Generator, n: int) -> tuple[SceneObject, ...]:
-    """Up to ``n`` leaves near the target cluster that may hide fruit (not the tag)."""
+    """Up to ``n`` leaves near the target cluster that may hide fruit (not the tag: a leaf that
+    would hide any of it from the scene's starting camera is not added)."""
     fruit = [o for o in scene.fruitlets if o.cluster == 0]
     spur = np.mean([o.centre_m for o in fruit], axis=0) + _UP * 0.01
     tag = scene.tags[0]
@@ -244,7 +245,12 @@ def _extra_leaves(scene: Scene, rng: np.random.Generator, n: int) -> tuple[Scene
     for _ in range(10 * n):
         if len(b.objects) - len(scene.objects) >= n:
             break
+        before = len(b.objects)
         _leaf(b, rng, spur, eye, [(tag.T_world_tag[:3, 3], tag.total_size_m * 0.75)])
+        if len(b.objects) > before and not _tag_visible(
+            replace(scene, objects=tuple(b.objects)), scene.camera_start
+        ):
+            del b.objects[before:]
     return tuple(b.objects[len(scene.objects) :])
 
 
@@ -383,10 +389,20 @@ def _day_scene(
     return Scene(base.camera, base.camera_start, tuple(objects), tags, base.T_world_base), present
 
 
+#: Half-angles (degrees) of the cones of viewing directions :func:`_hand_held_pose` tries in turn.
+VIEW_CONES_DEG = (20, 35, 50)
+
+
 def _hand_held_pose(
     scene: Scene, base_view: np.ndarray, rng: np.random.Generator, max_tries: int = 60
 ) -> np.ndarray:
-    """A hand-held ``T_world_camera`` at 0.2–0.35 m looking at the cluster with the tag in view."""
+    """A hand-held ``T_world_camera`` at 0.2–0.35 m looking at the cluster with the tag in view.
+
+    Viewing directions are drawn within 20° of the plant's ``base_view``; when a day's growth,
+    sway or leaves hide the tag from all of ``max_tries`` of them, within 35°, then 50° (as a
+    person would step aside to see the tag). The first cone draws exactly what it always did, so
+    seasons that never needed a wider one are unchanged.
+    """
     cam = scene.camera
     rig = cam.rig
     fruit = [o for o in scene.fruitlets if o.target]
@@ -395,8 +411,8 @@ def _hand_held_pose(
     tag = scene.tags[0]
     tag_centre = tag.T_world_tag[:3, 3]
     tag_half = tag.total_size_m / 2
-    for _ in range(max_tries):
-        view = _cone_direction(base_view, np.deg2rad(20), rng)
+    for cone_deg, _ in ((c, k) for c in VIEW_CONES_DEG for k in range(max_tries)):
+        view = _cone_direction(base_view, np.deg2rad(cone_deg), rng)
         aim = 0.5 * (cluster_centre + tag_centre) + rng.normal(0, 0.005, 3)
         axes = look_at(aim - view, aim, _UP)[:3, :3]
         dx, dy, _ = np.abs(axes.T @ (tag_centre - aim)) + tag_half * 1.45 + 0.004
@@ -411,7 +427,9 @@ def _hand_held_pose(
             continue
         if _tag_visible(scene, T):
             return T
-    raise RuntimeError(f"no hand-held pose with the tag in view in {max_tries} tries")
+    raise RuntimeError(
+        f"no hand-held pose with the tag in view in {max_tries} tries per cone of {VIEW_CONES_DEG} degrees"
+    )
 
 
 def _silhouette_px(renderer_rig, mesh: Mesh, T: np.ndarray) -> int:

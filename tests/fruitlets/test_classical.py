@@ -5,7 +5,7 @@ import pytest
 
 from smallcrop_pipelines.capture.rig import StereoRig
 from smallcrop_pipelines.fruitlets.classical import segment_fruitlets
-from smallcrop_pipelines.fruitlets.sizing import size_detection
+from smallcrop_pipelines.fruitlets.sizing import OCCLUDED_OUTLINE, size_detection
 from smallcrop_pipelines.fruitlets.tags import TagDetection
 
 RIG = StereoRig(
@@ -66,9 +66,13 @@ def test_an_occluder_in_front_is_left_out_of_the_fit():
     assert len(fruits) >= 1
     fruit = min(fruits, key=lambda f: np.hypot(*(f.centre_px - [300, 170])))
     assert fruit.occluded.mean() > 0.15  # the rays into the occluder are marked
-    s = size_detection(fruit.detection, disparity, RIG)
+    assert fruit.detection.outline_seen == pytest.approx(1 - fruit.occluded.mean())
+    s = size_detection(fruit.detection, disparity, RIG, min_outline_seen=0.0)
     # fitted on the free part of the outline, the size is that of the whole fruit
     assert s.diameter_mm == pytest.approx(12.0 * (1 - 0.006 / Z_M), rel=0.06)
+    # but by default an outline this hidden is not sized (sizing.MIN_OUTLINE_SEEN)
+    default = size_detection(fruit.detection, disparity, RIG)
+    assert np.isnan(default.diameter_mm) and default.outcome.startswith(OCCLUDED_OUTLINE)
     # while the visible mask stops at the occluder
     assert fruit.detection.box_xyxy[2] < 300 + 0.6 * r_px
 
@@ -107,7 +111,9 @@ def test_a_fruit_crossed_by_a_stem_is_found_and_sized():
     fruits = segment_fruitlets(image, disparity, RIG, tag)
     fruit = min(fruits, key=lambda f: np.hypot(*(f.centre_px - [300, 170])))
     assert np.hypot(*(fruit.centre_px - [300, 170])) < 3.0
-    s = size_detection(fruit.detection, disparity, RIG)
+    # the rays that meet the stem first (a quarter of them here) see no outline of the fruit's own
+    assert 0.6 < fruit.detection.outline_seen < 0.8
+    s = size_detection(fruit.detection, disparity, RIG, min_outline_seen=0.6)
     assert s.diameter_mm == pytest.approx(12.0 * (1 - 0.006 / Z_M), rel=0.08)
 
 
@@ -242,3 +248,40 @@ def test_a_weak_detection_does_not_pick_the_tagged_cluster():
     # with min_score at the weak one's score it is confident and picks its own group
     out = _classify_clusters([*cluster, weak], disparity, RIG, tag, ClassicalParams(min_score=0.3))
     assert [f.detection.in_cluster for f in out] == [False, False, False, True]
+
+
+def _explained(image, disparity, tag):
+    from smallcrop_pipelines.fruitlets.classical import EXPLAIN_STAGES
+
+    log: list[dict] = []
+    fruits = segment_fruitlets(image, disparity, RIG, tag, explain=log)
+    assert {e["stage"] for e in log} <= set(EXPLAIN_STAGES)
+    return fruits, log
+
+
+def test_explain_names_the_kept_fruit_and_changes_nothing():
+    image, disparity, tag = _scene([((300, 170), 0.004), ((380, 200), 0.005)])
+    fruits, log = _explained(image, disparity, tag)
+    plain = segment_fruitlets(image, disparity, RIG, tag)
+    assert [f.centre_px.tolist() for f in fruits] == [f.centre_px.tolist() for f in plain]
+    kept = [e for e in log if e["stage"] == "kept"]
+    assert len(kept) == len(fruits) == 2
+    for f in fruits:
+        assert any(np.hypot(e["x"] - f.centre_px[0], e["y"] - f.centre_px[1]) < 1e-6 for e in kept)
+
+
+def test_explain_says_why_an_outsized_fruit_and_a_flat_disc_were_dropped():
+    small = [((250, 120), 0.003), ((300, 110), 0.003), ((350, 125), 0.003)]
+    image, disparity, tag = _scene([*small, ((300, 165), 0.008)])
+    _, log = _explained(image, disparity, tag)
+    assert any(e["stage"] == "too large for its cluster" and abs(e["y"] - 165) < 5 for e in log)
+
+    diameter_m = 0.016
+    image, disparity, tag = _scene([((300, 170), diameter_m / 2)])
+    ys, xs = np.mgrid[: RIG.height, : RIG.width]
+    r_px = diameter_m / 2 * RIG.fx / Z_M
+    disparity[(xs - 300) ** 2 + (ys - 170) ** 2 < r_px**2] = RIG.fx * RIG.baseline_m / Z_M
+    _, log = _explained(image, disparity, tag)
+    at_disc = [e for e in log if np.hypot(e["x"] - 300, e["y"] - 170) < 5 and e["r"] > 0.7 * r_px]
+    assert any(e["stage"] == "depth bump not a sphere's" for e in at_disc)
+    assert not any(e["stage"] == "kept" for e in at_disc)

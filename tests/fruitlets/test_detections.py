@@ -12,15 +12,26 @@ def _disc(shape, cx, cy, r):
 def test_pack_unpack_round_trip_keeps_masks_origins_and_fit_points():
     a = FruitletDetection.from_full_mask(_disc((60, 80), 20, 30, 6), score=0.9, in_cluster=True)
     b = FruitletDetection.from_full_mask(_disc((60, 80), 60, 15, 9), score=0.4, in_cluster=False)
-    b = FruitletDetection(b.mask, b.origin, b.score, b.in_cluster, fit_points=np.array([[1.0, 2.0]] * 7))
+    b = FruitletDetection(
+        b.mask, b.origin, b.score, b.in_cluster, fit_points=np.array([[1.0, 2.0]] * 7), outline_seen=0.75
+    )
     back = unpack(pack([a, b]))
     assert len(back) == 2
     for orig, got in zip([a, b], back, strict=True):
         assert np.array_equal(got.full_mask((60, 80)), orig.full_mask((60, 80)))
         assert got.origin == orig.origin and got.score == orig.score and got.in_cluster == orig.in_cluster
-    assert back[0].fit_points is None
-    assert np.array_equal(back[1].fit_points, b.fit_points)
+    assert back[0].fit_points is None and back[0].outline_seen is None
+    assert np.array_equal(back[1].fit_points, b.fit_points) and back[1].outline_seen == 0.75
     assert unpack(pack([])) == []
+
+
+def test_detections_packed_before_outline_seen_existed_unpack_without_it():
+    packed = pack([FruitletDetection(_disc((20, 20), 10, 10, 3), (0, 0), 0.5, True, outline_seen=0.9)])
+    del packed["outline_seen"]
+    (det,) = unpack(packed)
+    assert det.outline_seen is None
+    with pytest.raises(ValueError, match="outline_seen"):
+        FruitletDetection(np.ones((2, 2), bool), (0, 0), 0.5, True, outline_seen=1.5)
 
 
 def test_box_and_full_mask_follow_the_origin():

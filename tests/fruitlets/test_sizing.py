@@ -4,7 +4,14 @@ import numpy as np
 
 from smallcrop_pipelines.capture.rig import StereoRig
 from smallcrop_pipelines.fruitlets.detections import FruitletDetection
-from smallcrop_pipelines.fruitlets.sizing import FLAT_OUTLINE, NO_DISPARITY, centre_disparity, size_detection
+from smallcrop_pipelines.fruitlets.sizing import (
+    FLAT_OUTLINE,
+    NO_DISPARITY,
+    OCCLUDED_OUTLINE,
+    centre_disparity,
+    contour_occluded,
+    size_detection,
+)
 
 RIG = StereoRig(
     width=200, height=160, fx=1000.0, fy=1000.0, cx=100.0, cy=80.0, cx_right=100.0, baseline_m=0.06
@@ -58,3 +65,36 @@ def test_no_valid_disparity_at_the_centre_gives_no_size_and_says_why():
     s = size_detection(det, disparity, RIG)
     assert math.isnan(s.diameter_mm) and s.outcome == NO_DISPARITY
     assert math.isnan(centre_disparity(disparity, 50, 50, 5))
+
+
+def test_a_mask_outline_cut_by_a_nearer_occluder_is_found_occluded_and_not_sized_by_default():
+    """Thesis §6.4.3: contour points with something nearer just outside them are occlusion
+    boundaries; the ellipse is fitted to the rest, and a mostly hidden outline gives no size."""
+    disc = _disc_mask(90, 80, 15)
+    disparity = np.full((160, 200), 150.0, dtype=np.float32)  # the backdrop, farther
+    disparity[disc] = 200.0
+    leaf = np.zeros_like(disc)
+    leaf[:, 98:] = True  # a leaf in front hides the fruit's right third
+    disparity[leaf] = 260.0
+    det = FruitletDetection.from_full_mask(disc & ~leaf, 0.9, True)
+    s = size_detection(det, disparity, RIG)
+    assert 0.3 < s.outline_seen < 0.8  # the cut edge along the leaf is occluded, the arc is not
+    assert math.isnan(s.diameter_mm) and s.outcome.startswith(OCCLUDED_OUTLINE)
+    loose = size_detection(det, disparity, RIG, min_outline_seen=0.0)
+    # fitted to the free arc only, the size is the whole fruit's (30 px at d = 200: 9 mm)
+    assert loose.outcome is None and abs(loose.minor_px - 30.0) < 2.0
+    # the same cut mask without the leaf's disparity (something of the fruit's own depth) looks free
+    flat = np.where(leaf, 150.0, disparity).astype(np.float32)
+    assert size_detection(det, flat, RIG, min_outline_seen=0.0).outline_seen > 0.95
+
+
+def test_a_free_mask_outline_is_seen_whole_and_the_detector_share_wins_when_given():
+    disc = _disc_mask(90, 80, 15)
+    disparity = np.where(disc, 200.0, 150.0).astype(np.float32)
+    det = FruitletDetection.from_full_mask(disc, 0.9, True)
+    s = size_detection(det, disparity, RIG)
+    assert s.outline_seen == 1.0 and s.outcome is None
+    told = FruitletDetection(det.mask, det.origin, det.score, True, outline_seen=0.5)
+    assert size_detection(told, disparity, RIG).outcome.startswith(OCCLUDED_OUTLINE)
+    pts = np.array([[0.5, 50.0], [20.0, 50.0], [100.0, 0.5]])  # on the border, inside, on the border
+    assert contour_occluded(pts, disparity, float("nan")).tolist() == [True, False, True]

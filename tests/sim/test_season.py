@@ -357,3 +357,15 @@ def test_levels_are_parameters_with_the_simulators_defaults(captures):
         SeasonLevels(p_abscise=1.5)
     with pytest.raises(ValueError):
         SeasonLevels(occluding_leaves=(4, 2))
+
+
+def test_extra_leaves_never_hide_the_tag_from_the_starting_camera():
+    """Occluding leaves are drawn near the cluster; one that would hide the tag is not added.
+    Cluster 8 of seed 7202 once had a leaf in front of its tag (at 1440×1080), so that no
+    hand-held pose saw the tag and the season could not be simulated."""
+    from smallcrop_pipelines.sim.generate import _tag_visible
+
+    camera = default_camera(1440, 1080)
+    _, plants, _ = season_mod._plants(9, DAYS, 7202, camera)
+    base, _, _ = plants[8]
+    assert len(base.objects) > 0 and _tag_visible(base, base.camera_start)
