@@ -50,7 +50,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from benchmarks.stereo import machine  # noqa: E402
+from benchmarks.stereo import machine, write_section  # noqa: E402
 from smallcrop_pipelines.association import ANCHOR_GATE_M  # noqa: E402
 
 BEGIN, END = "<!-- association:begin -->", "<!-- association:end -->"
@@ -516,16 +516,6 @@ def format_result(r: dict, threshold: float) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_section(text: str, path: Path) -> None:
-    old = path.read_text(encoding="utf-8") if path.is_file() else "# Benchmarks\n"
-    block = f"{BEGIN}\n{text}\n{END}"
-    if BEGIN in old and END in old:
-        new = old[: old.index(BEGIN)] + block + old[old.index(END) + len(END) :]
-    else:
-        new = old.rstrip("\n") + "\n\n" + block + "\n"
-    path.write_text(new, encoding="utf-8")
-
-
 def main(argv: list[str] | None = None) -> int:
     from smallcrop_pipelines.association import DEFAULT_MATCH_THRESHOLD, DEFAULT_WEIGHTS
 
@@ -579,7 +569,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         Path(args.json).write_text(json.dumps(result, indent=1, default=str), encoding="utf-8")
     if args.write:
-        write_section(text, REPO / "BENCHMARKS.md")
+        write_section(text, BEGIN, END)
     return 0
 
 

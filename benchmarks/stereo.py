@@ -83,17 +83,32 @@ def format_pipeline(result: dict[str, float]) -> str:
     )
 
 
-def write_section(text: str, begin: str = BEGIN, end: str = END) -> None:
-    """Replace the ``begin``..``end`` block of BENCHMARKS.md by ``text`` (append it when missing)."""
-    BEGIN, END = begin, end  # noqa: N806 - the markers of this block
-    path = REPO / "BENCHMARKS.md"
+#: Hand-written notes in a section start with this line; ``write_section`` keeps them.
+NOTES = "Notes (written by hand"
+#: What kept notes are marked with (once): they describe the run they were written after.
+KEPT_NOTES = "*(Kept by `--write` from an earlier run: check them against the numbers above.)*"
+
+
+def write_section(text: str, begin: str = BEGIN, end: str = END, path: Path | None = None) -> None:
+    """Replace the ``begin``..``end`` block of BENCHMARKS.md (or ``path``) by ``text`` (append it
+    when missing). Hand-written notes of the old block (from a line starting :data:`NOTES` to the
+    block's end) are kept at the end of the new one, marked :data:`KEPT_NOTES`, unless ``text``
+    brings notes of its own: a re-run must not silently drop what someone wrote about the numbers,
+    nor pass old notes off as written for the new ones."""
+    path = path or REPO / "BENCHMARKS.md"
     current = path.read_text(encoding="utf-8") if path.is_file() else "# Benchmarks\n"
-    block = f"{BEGIN}\n{text}\n{END}"
-    if BEGIN in current and END in current:
-        head, rest = current.split(BEGIN, 1)
-        current = head + block + rest.split(END, 1)[1]
+    if begin in current and end in current:
+        head, rest = current.split(begin, 1)
+        old_block, tail = rest.split(end, 1)
+        at = old_block.find(NOTES)
+        if at >= 0 and NOTES not in text:
+            notes = old_block[at:].strip()
+            if KEPT_NOTES not in notes:
+                notes = KEPT_NOTES + "\n\n" + notes
+            text = text.rstrip("\n") + "\n\n" + notes + "\n"
+        current = head + f"{begin}\n{text}\n{end}" + tail
     else:
-        current = current.rstrip() + "\n\n" + block + "\n"
+        current = current.rstrip() + "\n\n" + f"{begin}\n{text}\n{end}" + "\n"
     path.write_text(current, encoding="utf-8")
 
 

@@ -71,7 +71,8 @@ def test_workers_run_batches_in_processes_of_their_own_with_the_same_results(cap
     one = run_captures(capture_root, tmp_path / "one", workers=1, progress=lambda m: None)
     messages: list[str] = []
     two = run_captures(capture_root, tmp_path / "two", workers=2, batch_size=1, progress=messages.append)
-    assert two.succeeded == one.succeeded and len(two.succeeded) == 3 and two.failed == []
+    assert two.failed == [] and one.failed == [], (two.failed, one.failed, messages)
+    assert two.succeeded == one.succeeded and len(two.succeeded) == 3
     assert "3 batches on 2 worker processes" in messages
     pids = {run.tags[PID_TAG] for run in open_instance(tmp_path / "two").get_runs()}
     assert len(pids) == 2 and str(os.getpid()) not in pids

@@ -390,6 +390,19 @@ def _fsync(path: str) -> None:
         os.close(fd)
 
 
+def _ensure_group(store: Any, path: str) -> None:
+    """Open the group at ``path``, creating its metadata when missing. ``mode="a"`` checks and then
+    creates; another process (a batch worker writing its own capture) may create the same group in
+    between, and zarr then raises ``ContainsGroupError``: the group exists, which is all we need."""
+    for attempt in range(3):
+        try:
+            zarr.open_group(store, path=path, mode="a")
+            return
+        except zarr.errors.ContainsGroupError:
+            if attempt == 2:
+                raise
+
+
 class ArrayStore:
     """A Zarr v3 store of numpy arrays, one group per (asset, partition).
 
@@ -503,8 +516,8 @@ class ArrayStore:
     ) -> None:
         """Write a complete group ``<asset>/<name>`` (temp name) with its arrays."""
         store = self._backend.zarr_store
-        zarr.open_group(store, mode="a")  # root group metadata, if missing
-        zarr.open_group(store, path=asset, mode="a")  # asset group metadata, if missing
+        _ensure_group(store, "")  # root group metadata, if missing
+        _ensure_group(store, asset)  # asset group metadata, if missing
         meta = {_META_KEY: {"token": token, "arrays": sorted(arrays), "written_at_s": time.time()}}
         group = zarr.open_group(store, path=f"{asset}/{name}", mode="w-", attributes={**attributes, **meta})
         for array_name, array in arrays.items():

@@ -581,3 +581,26 @@ def test_the_process_cache_returns_copies_of_the_version_read(tmp_path, monkeypa
     small.put(("u", "a", "t1", "x"), np.zeros(80, np.uint8))
     small.put(("u", "a", "t2", "x"), np.zeros(80, np.uint8))  # over budget: the oldest goes
     assert small.get(("u", "a", "t1", "x")) is None and small.get(("u", "a", "t2", "x")) is not None
+
+
+def test_a_group_created_by_another_process_between_check_and_create_is_fine(tmp_path, monkeypatch):
+    """Two batch workers writing their first captures into a new store both create the root and
+    asset groups; zarr's ``mode="a"`` checks then creates, and the loser of that race got
+    ``ContainsGroupError`` (seen in CI: a capture failed with "A group exists in store ... at path
+    ''"). The writer now takes an existing group as it is."""
+    real = zarr.open_group
+    raced: list[str] = []
+
+    def racing_open_group(store, *args, path="", mode="a", **kw):
+        if mode == "a" and path not in raced:
+            raced.append(path)
+            real(store, *args, path=path, mode=mode, **kw)  # "the other process" creates it...
+            raise zarr.errors.ContainsGroupError(f"A group exists in store at path {path!r}.")
+        return real(store, *args, path=path, mode=mode, **kw)
+
+    monkeypatch.setattr(arrays_module.zarr, "open_group", racing_open_group)
+    store = ArrayStore(tmp_path / "race.zarr")
+    store.write("disparities", "a" * 8, {"disparity_px": np.ones((4, 4), np.float32)})
+    assert raced == ["", "disparities"]
+    monkeypatch.setattr(arrays_module.zarr, "open_group", real)
+    assert np.array_equal(store.read_array("disparities", "a" * 8, "disparity_px"), np.ones((4, 4)))
