@@ -386,7 +386,8 @@ def report(result, days: list[dt.date], timing: dict[str, float], steps: dict[st
         out.append(
             "Where the abscise-percent gap comes from (Greene's model on: every in-cluster fruit with true "
             "sizes; only the fruit the pipeline detected and tracked correctly on both days, true sizes; "
-            "the same detections with the pipeline's sizes; the pipeline):\n"
+            "of those only the ones it sized on both days, true sizes; the same with the pipeline's sizes; "
+            "the pipeline):\n"
         )
         rows = []
         for b in budget.itertuples(index=False):
@@ -399,7 +400,15 @@ def report(result, days: list[dt.date], timing: dict[str, float], steps: dict[st
             )
         out.append(
             md_table(
-                ["days", "truth AP % (n)", "tracked, true sizes", "tracked, vision sizes", "pipeline"], rows
+                [
+                    "days",
+                    "truth AP % (n)",
+                    "tracked, true sizes",
+                    "tracked and sized, true sizes",
+                    "tracked and sized, vision sizes",
+                    "pipeline",
+                ],
+                rows,
             )
             + "\n"
         )

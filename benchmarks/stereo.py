@@ -92,7 +92,7 @@ KEPT_NOTES = "*(Kept by `--write` from an earlier run: check them against the nu
 def write_section(text: str, begin: str = BEGIN, end: str = END, path: Path | None = None) -> None:
     """Replace the ``begin``..``end`` block of BENCHMARKS.md (or ``path``) by ``text`` (append it
     when missing). Hand-written notes of the old block (from a line starting :data:`NOTES` to the
-    block's end) are kept at the end of the new one, marked :data:`KEPT_NOTES`, unless ``text``
+    next heading or the block's end) are kept at the end of the new one, marked :data:`KEPT_NOTES`, unless ``text``
     brings notes of its own: a re-run must not silently drop what someone wrote about the numbers,
     nor pass old notes off as written for the new ones."""
     path = path or REPO / "BENCHMARKS.md"
@@ -102,7 +102,9 @@ def write_section(text: str, begin: str = BEGIN, end: str = END, path: Path | No
         old_block, tail = rest.split(end, 1)
         at = old_block.find(NOTES)
         if at >= 0 and NOTES not in text:
-            notes = old_block[at:].strip()
+            notes = old_block[at:]
+            heading = notes.find("\n#")  # the notes end at the next heading, or with the block
+            notes = (notes if heading < 0 else notes[:heading]).strip()
             if KEPT_NOTES not in notes:
                 notes = KEPT_NOTES + "\n\n" + notes
             text = text.rstrip("\n") + "\n\n" + notes + "\n"

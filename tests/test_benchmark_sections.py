@@ -27,3 +27,11 @@ def test_new_notes_win_and_a_missing_section_is_appended(tmp_path):
     assert "old notes" not in path.read_text() and "new notes" in path.read_text()
     write_section("other\n", "<!-- y:begin -->", "<!-- y:end -->", path)
     assert path.read_text().rstrip().endswith("<!-- y:end -->") and "new notes" in path.read_text()
+
+
+def test_notes_end_at_the_next_heading(tmp_path):
+    path = tmp_path / "BENCHMARKS.md"
+    path.write_text(f"{B}\n## X\n\nNotes (written by hand): top.\n\n### Table\n\n| a | 1 |\n{E}\n")
+    write_section("## X\n\n### Table\n\n| a | 2 |\n", B, E, path)
+    block = path.read_text().split(B)[1].split(E)[0]
+    assert "top." in block and "| a | 1 |" not in block and block.count("### Table") == 1

@@ -402,7 +402,7 @@ def vision_growth(sizes: pd.DataFrame, tracks: pd.DataFrame) -> pd.DataFrame:
 
 
 #: Steps of :func:`abscise_budget`, from the truth to the pipeline.
-BUDGET_STEPS = ("truth", "tracked_truth_sizes", "tracked_vision_sizes", "vision")
+BUDGET_STEPS = ("truth", "tracked_truth_sizes", "sized_truth_sizes", "tracked_vision_sizes", "vision")
 
 
 def abscise_budget(
@@ -416,8 +416,11 @@ def abscise_budget(
     * ``tracked_truth_sizes``: only the in-cluster fruit the pipeline detected *and* tracked
       correctly on both days (the detection's track is its fruit's majority track), true sizes —
       the effect of which fruit the pipeline sees;
-    * ``tracked_vision_sizes``: the same detections with the pipeline's sizes — the effect of the
-      size error;
+    * ``sized_truth_sizes``: of those, only the detections the pipeline gave a size (the sizing
+      rules leave out outlines too hidden, too flat or without disparity), true sizes — the
+      effect of which fruit get a size;
+    * ``tracked_vision_sizes``: the same sized detections with the pipeline's sizes — the effect
+      of the size error;
     * ``vision``: the pipeline's ``growth_summary`` — adds false positives, misclassified and
       mis-associated detections.
 
@@ -436,8 +439,11 @@ def abscise_budget(
     ok = m[m["fruit_id"].to_numpy() == majority.reindex(m["track_id"]).to_numpy()]
     ok = ok.merge(truth[["day", "capture", "fruit_id", "tag_id"]].astype({"fruit_id": "Int64"}), how="left")
 
-    def summary(diameter: str) -> pd.DataFrame:
-        values = ok[np.isfinite(ok[diameter].to_numpy(dtype=float))]
+    def summary(diameter: str, sized_only: bool = False) -> pd.DataFrame:
+        keep = np.isfinite(ok[diameter].to_numpy(dtype=float))
+        if sized_only:
+            keep &= np.isfinite(ok["diameter_mm_det"].to_numpy(dtype=float))
+        values = ok[keep]
         measurements = pd.DataFrame(
             {
                 "track_id": values["fruit_id"].astype(str),
@@ -451,6 +457,7 @@ def abscise_budget(
     sets = {
         "truth": truth_growth(truth),
         "tracked_truth_sizes": summary("diameter_mm_truth"),
+        "sized_truth_sizes": summary("diameter_mm_truth", sized_only=True),
         "tracked_vision_sizes": summary("diameter_mm_det"),
         "vision": vision_summary[vision_summary["source"] == "vision"]
         if "source" in vision_summary.columns

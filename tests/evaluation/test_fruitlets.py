@@ -290,3 +290,16 @@ def test_benchmark_report_formats_every_table():
     assert bench.season_days("4") == list(bench.THESIS_DAYS)
     assert bench.season_days("2021-05-01,2021-05-09") == ["2021-05-01", "2021-05-09"]
     assert len(bench.season_days("6")) == 6
+
+
+def test_the_abscise_budget_separates_which_fruit_are_sized_from_their_size_error():
+    sizes, tracks, truth = _season()
+    # fruit 1 (track 7/a) is the one fruit tracked correctly on both days; unsize it on day 2
+    unsized = sizes.copy()
+    unsized.loc[(unsized["capture"] == "c001") & (unsized["detection_id"] == 0), "diameter_mm"] = np.nan
+    full = ev.evaluate(sizes, tracks, truth, baseline_m=B).budget.iloc[0]
+    cut = ev.evaluate(unsized, tracks, truth, baseline_m=B).budget.iloc[0]
+    assert full["tracked_truth_sizes_n"] == full["sized_truth_sizes_n"] == 1
+    # (a step with no fruit measured on both days has no summary row: NaN)
+    assert cut["tracked_truth_sizes_n"] == 1 and np.nan_to_num(cut["sized_truth_sizes_n"]) == 0
+    assert np.nan_to_num(cut["tracked_vision_sizes_n"]) == 0
