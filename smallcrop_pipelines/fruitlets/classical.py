@@ -560,6 +560,10 @@ EXPLAIN_STAGES = (
 )
 
 
+def _no_why(stage: str, **values: float) -> None:
+    """The ``explain`` recorder when nobody asked (:func:`segment_fruitlets`)."""
+
+
 def _why(explain: list, stage: str, x: float, y: float, r: float, **values: float) -> None:
     """Append one ``explain`` record (see :func:`segment_fruitlets`)."""
     explain.append({"stage": stage, "x": float(x), "y": float(y), "r": float(r), **values})
@@ -652,20 +656,17 @@ def segment_fruitlets(
             tr.fruit_d[row],
         )
         fruit_d = float(fruit_d)
-        why = partial(_why, explain, x=x, y=y, r=r) if explain is not None else None
+        why = _no_why if explain is None else partial(_why, explain, x=x, y=y, r=r)
         if np.isfinite(fruit_d) and not (d_far <= fruit_d <= d_near * 1.05):
-            if why:
-                why("fruit off the cluster's depth", disparity_px=fruit_d)
+            why("fruit off the cluster's depth", disparity_px=fruit_d)
             continue  # not at the cluster's depth (background, or in front of the camera's band)
         free = ~occluded
         if free.mean() < p.min_unoccluded:
-            if why:
-                why("too few unoccluded edges", unoccluded=float(free.mean()))
+            why("too few unoccluded edges", unoccluded=float(free.mean()))
             continue
         e = _fit_ellipse(boundary[free])
         if e is None:
-            if why:
-                why("no ellipse")
+            why("no ellipse")
             continue
         res = _ellipse_radial_residual(e, boundary)
         # off the ellipse by more than edge noise and a fruitlet's out-of-roundness: an occluder
@@ -679,18 +680,15 @@ def segment_fruitlets(
         (ecx, ecy), (ea, eb), _ = e
         major, minor = max(ea, eb), min(ea, eb)
         if minor / major < p.min_axis_ratio:
-            if why:
-                why("not round (axis ratio)", axis_ratio=minor / major)
+            why("not round (axis ratio)", axis_ratio=minor / major)
             continue
         z = rig.depth_m(fruit_d) if np.isfinite(fruit_d) else z_tag
         d_mm = minor * z / rig.fx * 1000.0
         if not (p.min_diameter_mm <= d_mm <= p.max_diameter_mm):
-            if why:
-                why("diameter out of range", diameter_mm=d_mm)
+            why("diameter out of range", diameter_mm=d_mm)
             continue
         if math.hypot(ecx - x, ecy - y) > 0.5 * minor:
-            if why:
-                why("ellipse off the candidate", shift_px=math.hypot(ecx - x, ecy - y))
+            why("ellipse off the candidate", shift_px=math.hypot(ecx - x, ecy - y))
             continue
         rms = float(np.sqrt(np.mean(res[free] ** 2))) / (0.5 * minor)
         score = float(
@@ -699,8 +697,7 @@ def segment_fruitlets(
             * (1 - math.exp(-float(np.median(strength[free])) / (2 * p.min_edge_step)))
         )
         if score < min(p.min_score, p.min_score_sphere):
-            if why:
-                why("low score", score=score, rms=rms, unoccluded=float(free.mean()))
+            why("low score", score=score, rms=rms, unoccluded=float(free.mean()))
             continue
         scored.append((score, j, boundary, free, e, minor, fruit_d))
 
@@ -710,10 +707,9 @@ def segment_fruitlets(
     scored.sort(key=lambda s: s[0] < p.min_score)
     for score, j, boundary, free, e, minor, fruit_d in scored:
         x, y, r = cands[j, 0], cands[j, 1], cands[j, 2]
-        why = partial(_why, explain, x=x, y=y, r=r, score=score) if explain is not None else None
+        why = _no_why if explain is None else partial(_why, explain, x=x, y=y, r=r, score=score)
         if taken[int(round(y)), int(round(x))]:
-            if why:
-                why("centre already taken")
+            why("centre already taken")
             continue
         (ecx, ecy), _, _ = e
         # the mask, drawn in a box around the fruit only
@@ -731,8 +727,7 @@ def segment_fruitlets(
             with np.errstate(invalid="ignore"):
                 mask &= ~(disparity[box] > fruit_d + p.occluder_margin_px)
         if mask.sum() < 0.3 * math.pi * (0.5 * minor) ** 2:
-            if why:
-                why("mask too small", area_ratio=float(mask.sum() / (math.pi * (0.5 * minor) ** 2)))
+            why("mask too small", area_ratio=float(mask.sum() / (math.pi * (0.5 * minor) ** 2)))
             continue
         ys_, xs_ = np.nonzero(mask)
         y0, x0 = ys_.min(), xs_.min()
@@ -740,22 +735,19 @@ def segment_fruitlets(
         origin = (int(x0 + bx0), int(y0 + by0))
         bump, bump_exp, valid = _depth_bump(disparity, crop, origin, e, fruit_d, rig)
         if np.isfinite(fruit_d) and valid < p.min_valid_disparity:
-            if why:
-                why("too little valid disparity", valid=valid)
+            why("too little valid disparity", valid=valid)
             continue  # mostly unmatched: a shadow between fruit or a texture-less backdrop, not a lit fruit
         if np.isfinite(bump) and not (
             p.min_bump_ratio * bump_exp - p.bump_noise_px
             <= bump
             <= p.max_bump_ratio * bump_exp + 8 * p.bump_noise_px
         ):
-            if why:
-                why("depth bump not a sphere's", bump_px=bump, bump_expected_px=bump_exp)
+            why("depth bump not a sphere's", bump_px=bump, bump_expected_px=bump_exp)
             continue  # flat (leaf, texture) or something in front of its centre: not a fruit
         if score < p.min_score and not (
             np.isfinite(bump) and p.sphere_bump_min * bump_exp <= bump <= p.sphere_bump_max * bump_exp
         ):
-            if why:
-                why("weak outline without a sphere's bump", bump_px=bump, bump_expected_px=bump_exp)
+            why("weak outline without a sphere's bump", bump_px=bump, bump_expected_px=bump_exp)
             continue  # a weak outline needs a sphere's depth bump
         taken[box] |= mask
         det = FruitletDetection(

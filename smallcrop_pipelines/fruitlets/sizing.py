@@ -159,8 +159,8 @@ def size_detection(
     ``min_outline_seen=0`` sizes every outline however much of it is hidden."""
     pts, correction = outline_points(det)
     seen = float("nan") if det.outline_seen is None else float(det.outline_seen)
+    mask = det.full_mask(disparity.shape)
     if correction and len(pts) >= MIN_FIT_POINTS:  # a mask contour: find its occluded part
-        mask = det.full_mask(disparity.shape)
         inside = disparity[mask & np.isfinite(disparity)]
         fruit_d = float(np.percentile(inside, 95)) if inside.size else float("nan")
         occluded = contour_occluded(pts, disparity, fruit_d)
@@ -176,7 +176,7 @@ def size_detection(
     (u, v), (a, b), angle = cv2.fitEllipse(pts.astype(np.float32).reshape(-1, 1, 2))
     major, minor = max(a, b) + correction, min(a, b) + correction
     side = max(3, int(round(window_fraction * minor)) | 1)
-    d = centre_disparity(disparity, u, v, side, det.full_mask(disparity.shape))
+    d = centre_disparity(disparity, u, v, side, mask)
     if not math.isfinite(d) or d + rig.doffs_px <= 0:
         return FruitSize(
             float(u),

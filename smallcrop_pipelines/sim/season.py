@@ -411,22 +411,23 @@ def _hand_held_pose(
     tag = scene.tags[0]
     tag_centre = tag.T_world_tag[:3, 3]
     tag_half = tag.total_size_m / 2
-    for cone_deg, _ in ((c, k) for c in VIEW_CONES_DEG for k in range(max_tries)):
-        view = _cone_direction(base_view, np.deg2rad(cone_deg), rng)
-        aim = 0.5 * (cluster_centre + tag_centre) + rng.normal(0, 0.005, 3)
-        axes = look_at(aim - view, aim, _UP)[:3, :3]
-        dx, dy, _ = np.abs(axes.T @ (tag_centre - aim)) + tag_half * 1.45 + 0.004
-        needed = max((dx + cam.baseline_m / 2) / (cam.width / 2 / cam.fx), dy / (cam.height / 2 / cam.fy))
-        distance = float(np.clip(max(rng.uniform(*DISTANCE_M), needed), *DISTANCE_M))
-        T = look_at(aim - view * distance, aim, _UP) @ pose(
-            rotation_matrix([0, 0, 1], np.deg2rad(rng.uniform(-15, 15))), np.zeros(3)
-        )
-        T[:3, 3] -= T[:3, 0] * cam.baseline_m / 2
-        uv, z = project_points(cluster_centre[None], T, rig)
-        if not (np.all(z > 0) and 0 <= uv[0, 0] < rig.width and 0 <= uv[0, 1] < rig.height):
-            continue
-        if _tag_visible(scene, T):
-            return T
+    for cone_deg in VIEW_CONES_DEG:
+        for _ in range(max_tries):
+            view = _cone_direction(base_view, np.deg2rad(cone_deg), rng)
+            aim = 0.5 * (cluster_centre + tag_centre) + rng.normal(0, 0.005, 3)
+            axes = look_at(aim - view, aim, _UP)[:3, :3]
+            dx, dy, _ = np.abs(axes.T @ (tag_centre - aim)) + tag_half * 1.45 + 0.004
+            needed = max((dx + cam.baseline_m / 2) / (cam.width / 2 / cam.fx), dy / (cam.height / 2 / cam.fy))
+            distance = float(np.clip(max(rng.uniform(*DISTANCE_M), needed), *DISTANCE_M))
+            T = look_at(aim - view * distance, aim, _UP) @ pose(
+                rotation_matrix([0, 0, 1], np.deg2rad(rng.uniform(-15, 15))), np.zeros(3)
+            )
+            T[:3, 3] -= T[:3, 0] * cam.baseline_m / 2
+            uv, z = project_points(cluster_centre[None], T, rig)
+            if not (np.all(z > 0) and 0 <= uv[0, 0] < rig.width and 0 <= uv[0, 1] < rig.height):
+                continue
+            if _tag_visible(scene, T):
+                return T
     raise RuntimeError(
         f"no hand-held pose with the tag in view in {max_tries} tries per cone of {VIEW_CONES_DEG} degrees"
     )

@@ -394,13 +394,10 @@ def _ensure_group(store: Any, path: str) -> None:
     """Open the group at ``path``, creating its metadata when missing. ``mode="a"`` checks and then
     creates; another process (a batch worker writing its own capture) may create the same group in
     between, and zarr then raises ``ContainsGroupError``: the group exists, which is all we need."""
-    for attempt in range(3):
-        try:
-            zarr.open_group(store, path=path, mode="a")
-            return
-        except zarr.errors.ContainsGroupError:
-            if attempt == 2:
-                raise
+    try:
+        zarr.open_group(store, path=path, mode="a")
+    except zarr.errors.ContainsGroupError:
+        zarr.open_group(store, path=path, mode="r")  # made by another process in between: there
 
 
 class ArrayStore:
