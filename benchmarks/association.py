@@ -16,7 +16,8 @@ captures of one tag on different days is matched by
   centre encoder of the node features and the pairwise centre prior of the scores; made with
   ``--train-ablations [--training-cache DIR]``, which runs the ``association_model`` asset with
   the shipped weights' configuration and one switch changed),
-* ``hungarian`` — the baseline (tag-frame centres, 8 mm gate), and with the anchors' 4 mm gate alone,
+* ``hungarian`` — the baseline (tag-frame centres, 8 mm gate, then the reprojection stage for the
+  fruit left), without its reprojection stage, and with the anchors' 4 mm gate alone,
 * ``gnn+anchors`` / ``gnn+veto`` — the network combined with the Hungarian pairs within the tight
   gate :data:`~smallcrop_pipelines.association.ANCHOR_GATE_M` (the ``gnn`` associator with
   ``anchors: fill`` / ``anchors: veto``),
@@ -52,6 +53,7 @@ sys.path.insert(0, str(REPO))
 
 from benchmarks.stereo import machine, write_section  # noqa: E402
 from smallcrop_pipelines.association import ANCHOR_GATE_M  # noqa: E402
+from smallcrop_pipelines.fruitlets.association import REPROJECTION_TOLERANCE  # noqa: E402
 
 BEGIN, END = "<!-- association:begin -->", "<!-- association:end -->"
 THRESHOLDS = (0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
@@ -68,18 +70,26 @@ SETTINGS = {"default": 9000, "hard": 9100}
 #: The development seeds (``--development``; choices are made on these: the model card's table).
 DEVELOPMENT_SETTINGS = {"default": 300, "hard": 302}
 #: Variants of the gnn: (the matcher's rule, centre gate in m (0: none), anchor gate in m (0: no
-#: anchors), anchor mode); the keys name the table rows: "<rule>" for the network alone,
-#: "anchors: <mode>" for the network combined with the tight-gate Hungarian anchors.
+#: anchors), anchor mode, reprojection tolerance (None: no reprojection stage)); the keys name the
+#: table rows: "<rule>" for the network alone, "anchors: <mode>" for the network combined with the
+#: tight-gate Hungarian anchors, "+ reprojection" with the baseline's reprojection stage after.
 RULES = {
-    "all": ("all", 0.03, 0.0, "fill"),
-    "either": ("either", 0.03, 0.0, "fill"),
-    "both": ("both", 0.03, 0.0, "fill"),
-    "all, no gate": ("all", 0.0, 0.0, "fill"),
-    "anchors: fill": ("all", 0.03, ANCHOR_GATE_M, "fill"),
-    "anchors: veto": ("all", 0.03, ANCHOR_GATE_M, "veto"),
+    "all": ("all", 0.03, 0.0, "fill", None),
+    "either": ("either", 0.03, 0.0, "fill", None),
+    "both": ("both", 0.03, 0.0, "fill", None),
+    "all, no gate": ("all", 0.0, 0.0, "fill", None),
+    "all + reprojection": ("all", 0.03, 0.0, "fill", REPROJECTION_TOLERANCE),
+    "anchors: fill": ("all", 0.03, ANCHOR_GATE_M, "fill", None),
+    "anchors: veto": ("all", 0.03, ANCHOR_GATE_M, "veto", None),
+    "anchors: fill + reprojection": ("all", 0.03, ANCHOR_GATE_M, "fill", REPROJECTION_TOLERANCE),
 }
 #: Matcher and rule shown in the tables for the combined variants.
-ROW_NAMES = {"anchors: fill": ("gnn+anchors", "all"), "anchors: veto": ("gnn+veto", "all")}
+ROW_NAMES = {
+    "all + reprojection": ("gnn+reprojection", "all"),
+    "anchors: fill": ("gnn+anchors", "all"),
+    "anchors: veto": ("gnn+veto", "all"),
+    "anchors: fill + reprojection": ("gnn+anchors+reprojection", "all"),
+}
 #: The gnn associator's default rule (bold in the tables; the threshold and ablation tables use it).
 DEFAULT_RULE = "all"
 
@@ -173,6 +183,7 @@ def evaluate_gnn(
     rules it names) gets each pair's matching score at ``threshold`` (None: no target fruitlet)."""
     from smallcrop_pipelines.association.inference import select_pairs
     from smallcrop_pipelines.association.train import MatchCounts, pair_counts
+    from smallcrop_pipelines.fruitlets.association import reprojection_match
 
     counts = {rule: {t: MatchCounts() for t in THRESHOLDS} for rule in RULES}
     ms = []
@@ -188,7 +199,7 @@ def evaluate_gnn(
         log_p, na, nb = matcher.log_assignment(ca.obs, cb.obs)
         anchors = {g: matcher.anchors(ca.obs, cb.obs, g) for g in {v[2] for v in RULES.values()}}
         for t in THRESHOLDS:
-            for rule, (kept, gate, anchor_gate, mode) in RULES.items():
+            for rule, (kept, gate, anchor_gate, mode, tol) in RULES.items():
                 pred = select_pairs(
                     log_p,
                     na,
@@ -201,6 +212,8 @@ def evaluate_gnn(
                     anchors=anchors[anchor_gate],
                     anchor_mode=mode,
                 )
+                if tol is not None:
+                    pred += reprojection_match(ca.obs, cb.obs, pred, tolerance=tol)
                 c = pair_counts(pred, ca.fruit_id, ca.target, cb.fruit_id, cb.target)
                 counts[rule][t].add(c)
                 if per_pair is not None and rule in per_pair and t == threshold:
@@ -212,11 +225,12 @@ def evaluate_hungarian(
     caps, pairs, per_pair: list | None = None
 ) -> tuple[dict[str, dict[str, float]], list[float]]:
     """The baseline as the pipeline calls it ("all": every fruitlet, 8 mm gate), with
-    ``in_cluster_only`` ("both"), and with the anchors' tight gate alone ("anchors only")."""
+    ``in_cluster_only`` ("both"), without its reprojection stage ("3-D only") and with the anchors'
+    tight gate alone ("anchors only")."""
     from smallcrop_pipelines.association.train import MatchCounts, pair_counts
     from smallcrop_pipelines.fruitlets.association import hungarian_match
 
-    counts = {"all": MatchCounts(), "both": MatchCounts(), "anchors only": MatchCounts()}
+    counts = {k: MatchCounts() for k in ("all", "both", "3-D only", "anchors only")}
     ms = []
     for a, b in pairs:
         ca, cb = caps[a], caps[b]
@@ -229,7 +243,9 @@ def evaluate_hungarian(
             per_pair.append(c.ms_sum if c.pairs else None)
         pred = hungarian_match(ca.obs, cb.obs, in_cluster_only=True)
         counts["both"].add(pair_counts(pred, ca.fruit_id, ca.target, cb.fruit_id, cb.target))
-        pred = hungarian_match(ca.obs, cb.obs, gate_m=ANCHOR_GATE_M)
+        pred = hungarian_match(ca.obs, cb.obs, reprojection_tolerance=None)
+        counts["3-D only"].add(pair_counts(pred, ca.fruit_id, ca.target, cb.fruit_id, cb.target))
+        pred = hungarian_match(ca.obs, cb.obs, gate_m=ANCHOR_GATE_M, reprojection_tolerance=None)
         counts["anchors only"].add(pair_counts(pred, ca.fruit_id, ca.target, cb.fruit_id, cb.target))
     return {rule: _summary(c) for rule, c in counts.items()}, ms
 
@@ -350,7 +366,7 @@ def run(args, log) -> dict:
 
 
 #: gnn variants compared with the Hungarian baseline pair by pair (the cluster bootstrap).
-COMPARED = ("all", "anchors: fill")
+COMPARED = ("all", "anchors: fill", "all + reprojection", "anchors: fill + reprojection")
 
 
 def bootstrap_difference(
@@ -447,11 +463,10 @@ def format_result(r: dict, threshold: float) -> str:
             if rule == "ms_median":
                 continue
             h = e["hungarian"][rule]
-            shown = (
-                f"all, {1000 * r['anchor_gate_m']:g} mm gate (the anchors alone)"
-                if rule == "anchors only"
-                else rule
-            )
+            shown = {
+                "anchors only": f"all, {1000 * r['anchor_gate_m']:g} mm gate, 3-D only (the anchors alone)",
+                "3-D only": "all, 3-D only (no reprojection stage)",
+            }.get(rule, rule)
             lines.append(
                 head + f"| hungarian | {shown} | {_pct(h['precision'])} | {_pct(h['recall'])} | "
                 f"{_pct(h['matching_score'])} | {e['hungarian']['ms_median']:.2f} |"

@@ -30,7 +30,7 @@ from smallcrop_pipelines.assets.metadata import markdown_table, preview, timed
 from smallcrop_pipelines.assets.stereo import _rig_of, disparities, rectified_frames
 from smallcrop_pipelines.errors import InputError
 from smallcrop_pipelines.fruitlets.association import CaptureObservation, build_tracks
-from smallcrop_pipelines.fruitlets.centres import fruit_centres_tag
+from smallcrop_pipelines.fruitlets.centres import depth_supports, fruit_centres_tag
 from smallcrop_pipelines.fruitlets.detections import FruitletDetection, pack, unpack
 from smallcrop_pipelines.fruitlets.sizing import size_detection, size_record
 from smallcrop_pipelines.fruitlets.tags import TagDetection, cluster_tag, detect_tags, tag_pose_from_stereo
@@ -193,7 +193,7 @@ def _day_and_name(frame_attrs: dict) -> tuple[dt.date | None, str]:
     partitions_def=CAPTURES,
     backfill_policy=CAPTURE_BACKFILL,
     group_name=GROUP,
-    code_version="1",
+    code_version="2",
     deps=[fruitlet_masks],
     pool="duckdb_writer",
     kinds={"duckdb"},
@@ -204,9 +204,11 @@ def fruitlet_sizes(context: dg.AssetExecutionContext, arrays: ArrayStoreResource
     ``diameter_mm = minor_px · Z / fx`` with ``Z`` the depth of the largest disparity in a square
     window at the fruit centre (:mod:`smallcrop_pipelines.fruitlets.sizing`). Extra columns:
     ``capture_key``, ``outcome`` (why ``diameter_mm`` is NULL), ``n_fit_points``, ``outline_seen`` (the
-    share of the outline seen unoccluded: under 0.8 the fruit is not sized) and the fruit
+    share of the outline seen unoccluded: under 0.8 the fruit is not sized), the fruit
     centre in the cluster tag's frame ``x_tag_m, y_tag_m, z_tag_m`` (for association: the median
-    3-D point of the mask, :func:`~smallcrop_pipelines.fruitlets.centres.fruit_centre_camera`). The
+    3-D point of the mask, :func:`~smallcrop_pipelines.fruitlets.centres.fruit_centre_camera`) and
+    ``depth_support``, the share of the mask with a valid disparity (under 0.5 the associator
+    trusts the centre's image position but not its depth). The
     capture's row in ``fruitlet_captures`` says what happened to it. A batch of captures writes
     its rows in one transaction.
     """
@@ -222,6 +224,7 @@ def _sizes(context: dg.AssetExecutionContext, arrays: ArrayStoreResource, key: s
     day, name = _day_and_name(frame_attrs)
     T = packed["T_camera_tag"]
     centres = fruit_centres_tag(detections, disp, rig, T if np.all(np.isfinite(T)) else None)
+    support = depth_supports(detections, disp, rig)
     rows = []
     for i, (det, tag_xyz) in enumerate(zip(detections, centres, strict=True)):
         rows.append(
@@ -235,6 +238,7 @@ def _sizes(context: dg.AssetExecutionContext, arrays: ArrayStoreResource, key: s
                 "x_tag_m": float(tag_xyz[0]),
                 "y_tag_m": float(tag_xyz[1]),
                 "z_tag_m": float(tag_xyz[2]),
+                "depth_support": float(support[i]),
             }
         )
     sizes = pd.DataFrame(rows, columns=list(_SIZE_COLUMNS))
@@ -301,6 +305,7 @@ _SIZE_COLUMNS = (
     "x_tag_m",
     "y_tag_m",
     "z_tag_m",
+    "depth_support",
 )
 
 
@@ -318,14 +323,13 @@ def _observations(
                 f"capture {capture_key}: fruitlet_sizes has {len(rows)} rows, fruitlet_masks "
                 f"{len(detections)} detections; re-run the capture"
             )
-        extra = {}
+        # the rig always (the Hungarian baseline projects centres with it; attrs only, cheap)
+        extra: dict = {"rig": _rig_of(arrays, capture_key)[0]}
         if with_pixels:
-            rig, _ = _rig_of(arrays, capture_key)
             tags = _tags_from_arrays(arrays.read("cluster_tags", capture_key))
-            extra = {
+            extra |= {
                 "image": arrays.read_array("rectified_frames", capture_key, "left"),
                 "disparity": arrays.read_array("disparities", capture_key, "disparity_px"),
-                "rig": rig,
                 "tag": next((t for t in tags if t.tag_id == tag_id), None),
             }
         T = packed["T_camera_tag"]
@@ -336,13 +340,17 @@ def _observations(
             detections=detections,
             centres_tag_m=rows[["x_tag_m", "y_tag_m", "z_tag_m"]].to_numpy(dtype=np.float64),
             T_camera_tag=T if np.all(np.isfinite(T)) else None,
+            # tables or rows written before the column existed: unknown (trusted)
+            depth_support=(
+                rows["depth_support"].to_numpy(dtype=np.float64) if "depth_support" in rows else None
+            ),
             **extra,
         )
         by_tag.setdefault(tag_id, []).append(obs)
     return by_tag
 
 
-@dg.asset(group_name=GROUP, code_version="1", deps=[fruitlet_sizes], pool="duckdb_writer", kinds={"duckdb"})
+@dg.asset(group_name=GROUP, code_version="2", deps=[fruitlet_sizes], pool="duckdb_writer", kinds={"duckdb"})
 def fruitlet_tracks(
     context: dg.AssetExecutionContext,
     association: FruitletAssociator,

@@ -41,7 +41,7 @@ import numpy as np
 
 from smallcrop_pipelines.capture.rig import StereoRig
 from smallcrop_pipelines.fruitlets.association import CaptureObservation
-from smallcrop_pipelines.fruitlets.centres import fruit_centres_tag
+from smallcrop_pipelines.fruitlets.centres import depth_supports, fruit_centres_tag
 from smallcrop_pipelines.fruitlets.detections import FruitletDetection
 from smallcrop_pipelines.fruitlets.tags import TagDetection, detect_tags, tag_pose_from_stereo
 from smallcrop_pipelines.sim.season import SeasonLevels
@@ -411,6 +411,7 @@ def labelled_capture(
         image=view.left,
         disparity=disparity,
         rig=rig,
+        depth_support=depth_supports(detections, disparity, rig),
     )
     return LabelledCapture(
         obs,

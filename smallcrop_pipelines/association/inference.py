@@ -35,7 +35,7 @@ from smallcrop_pipelines.association import DEFAULT_MATCH_THRESHOLD, DEFAULT_PAI
 from smallcrop_pipelines.association.features import NodeArrays, observation_nodes
 from smallcrop_pipelines.association.gnn import AttentionalAssociationNet, mutual_matches
 from smallcrop_pipelines.association.train import collate, file_sha256, load_weights, resolve_device
-from smallcrop_pipelines.fruitlets.association import CaptureObservation, hungarian_match
+from smallcrop_pipelines.fruitlets.association import CaptureObservation, hungarian_match, reprojection_match
 
 #: Which mutual-best pairs are kept: "all" (any class, the default: a detector's cluster class is
 #: often wrong — the classical segmenter puts ~16 % of the cluster's fruit out of it — and the
@@ -119,6 +119,7 @@ class GNNMatcher:
         gate_m: float = DEFAULT_GATE_M,
         anchor_gate_m: float = 0.0,
         anchor_mode: str = "fill",
+        reprojection_tolerance: float | None = None,
         device: str = "cpu",
         info: dict | None = None,
         sha256: str | None = None,
@@ -128,6 +129,10 @@ class GNNMatcher:
         anchor_gate_m: gate of the geometric anchors (tight-gate Hungarian pairs, metres; 0: none;
             :data:`~smallcrop_pipelines.association.ANCHOR_GATE_M` is the derived value);
             ``anchor_mode``: :data:`ANCHOR_MODES`.
+        reprojection_tolerance: when set, the detections left unmatched are then paired by the
+            Hungarian baseline's reprojection stage
+            (:func:`~smallcrop_pipelines.fruitlets.association.reprojection_match`) with this
+            tolerance; None: not.
         threads: torch CPU threads for one forward pass (None: torch's setting). The graphs are
             tiny: one thread is the fastest, and on a shared machine extra threads mostly wait
             (measured: ~15 ms per pair with one thread, 10–30× more with two under load).
@@ -143,6 +148,7 @@ class GNNMatcher:
             raise ValueError(f"anchor_mode must be one of {ANCHOR_MODES} (got {anchor_mode!r})")
         self.anchor_gate_m = float(anchor_gate_m)
         self.anchor_mode = anchor_mode
+        self.reprojection_tolerance = reprojection_tolerance
         self.threads = threads
         self.info = info or {}
         self.sha256 = sha256
@@ -196,14 +202,27 @@ class GNNMatcher:
         gate_m: float | None = None,
         anchor_gate_m: float | None = None,
         anchor_mode: str | None = None,
+        reprojection_tolerance: float | None | str = "matcher",
     ) -> list[tuple[int, int]]:
         """Pairs (detection id in ``previous``, detection id in ``current``).
 
         Mutual best pairs of fruitlet nodes with ``P`` above the threshold, kept by ``rule``
         (:data:`PAIR_RULES`), whose tag-frame centres, where both are known, are at most ``gate_m``
         apart; with ``anchor_gate_m > 0`` combined with the Hungarian pairs within that gate as
-        ``anchor_mode`` says (:func:`select_pairs`). None: the matcher's settings.
+        ``anchor_mode`` says (:func:`select_pairs`); with a ``reprojection_tolerance`` the
+        detections left are then paired by reprojection. None (``"matcher"`` for the tolerance):
+        the matcher's settings.
         """
+        tol = self.reprojection_tolerance if reprojection_tolerance == "matcher" else reprojection_tolerance
+        pairs = self._network_pairs(previous, current, threshold, rule, gate_m, anchor_gate_m, anchor_mode)
+        if tol is None:
+            return pairs
+        rule = self.rule if rule is None else rule
+        return pairs + reprojection_match(
+            previous, current, pairs, tolerance=float(tol), in_cluster_only=rule == "both"
+        )
+
+    def _network_pairs(self, previous, current, threshold, rule, gate_m, anchor_gate_m, anchor_mode):
         rule = self.rule if rule is None else rule
         anchor_gate_m = self.anchor_gate_m if anchor_gate_m is None else float(anchor_gate_m)
         anchor_mode = self.anchor_mode if anchor_mode is None else anchor_mode
@@ -234,8 +253,11 @@ class GNNMatcher:
     def anchors(
         previous: CaptureObservation, current: CaptureObservation, gate_m: float
     ) -> list[tuple[int, int]]:
-        """The geometric anchors: the Hungarian baseline's pairs within ``gate_m`` (none when ``<= 0``)."""
-        return hungarian_match(previous, current, gate_m=gate_m) if gate_m > 0 else []
+        """The geometric anchors: the Hungarian baseline's 3-D pairs within ``gate_m`` (none when
+        ``<= 0``; without its reprojection stage, which is not tight)."""
+        if gate_m <= 0:
+            return []
+        return hungarian_match(previous, current, gate_m=gate_m, reprojection_tolerance=None)
 
     __call__ = match
 

@@ -9,7 +9,9 @@ seen since; unmatched fruitlets start new tracks. A track takes at most one dete
 capture, so a fruitlet is never in two tracks of one capture.
 
 :func:`hungarian_match` is the baseline matcher: minimum total distance between tag-relative
-3-D centres, with a distance gate.
+3-D centres, with a distance gate; then (:func:`reprojection_match`) the fruit still unmatched are
+paired where one's centre, seen from the other capture, falls inside the other's silhouette — for
+fruit whose stereo depth failed in one of the two captures.
 """
 
 from __future__ import annotations
@@ -28,6 +30,30 @@ from smallcrop_pipelines.fruitlets.tags import TagDetection
 #: Default gate of the Hungarian baseline: centres farther apart than this (in the tag frame)
 #: are never matched. Fruitlets of one cluster hang ~1–2 cm apart and move a few mm per day.
 DEFAULT_GATE_M = 0.008
+#: Second stage of the Hungarian baseline (:func:`reprojection_match`): a fruit's centre from one
+#: capture, projected into the other, must land within this many equivalent radii
+#: (``sqrt(area / pi)``) of the other detection's mask centroid. A sphere's centre projects onto
+#: its silhouette's centre, so 1.0 means "inside the silhouette": the lateral budget of an
+#: undisturbed fruit between two days (growth, sway, tag pose; ``ANCHOR_GATE_M``'s ~3 mm) is below
+#: the radius of all but the smallest fruitlets, while a neighbour's centre lies at least a
+#: radius outside it unless hidden straight behind it.
+#:
+#: Why a second stage: the gate of the first is in 3-D, and the depth of a fruit is its weak
+#: coordinate. On the development seeds (300–301, default setting) 24 of 227 true pairs failed
+#: the 8 mm gate with the measured centres but none with the true ones: in 4 % of detections SGBM
+#: put the whole smooth fruit 14–70 mm off in depth (an occluder's disparity carried over, or a
+#: fruit nearer than the search range), or found no valid disparity on it at all. The image
+#: position of such a fruit is still right, and so is the tag pose (0.3° median error).
+REPROJECTION_TOLERANCE = 1.0
+#: A detection's depth is trusted when at least this share of its mask pixels has a valid
+#: disparity (:func:`~smallcrop_pipelines.fruitlets.centres.depth_support`); the reprojection
+#: stage re-pairs only detections with less (or no centre). Half: on the development seeds 90 % of
+#: the centres within 6 mm of the truth had at least 0.69 of their mask valid (5 %: 0.42), while
+#: the grossly wrong ones mostly had under 0.4 — SGBM's texture test leaves a smooth fruit mostly
+#: invalid, and the few values left on it are often an occluder's carried over. Letting every
+#: leftover pair in instead cost precision in the hard setting (a fruit hidden behind one that
+#: fell, seen the day after, lies inside the fallen one's silhouette).
+MIN_DEPTH_SUPPORT = 0.5
 
 
 @dataclass(frozen=True, eq=False)
@@ -45,6 +71,9 @@ class CaptureObservation:
         T_camera_tag: (4, 4) tag pose in the camera, or None when the stereo gave none.
         image, disparity, rig: the rectified left image (H, W, 3) uint8, its disparity (H, W)
             float32 px and the rig, for associators that look at pixels; may be None.
+        depth_support: (N,) share of each detection's mask with a valid disparity
+            (:func:`~smallcrop_pipelines.fruitlets.centres.depth_support`; NaN: unknown), or None
+            (then measured on ``disparity`` when there is one).
     """
 
     day: dt.date
@@ -57,12 +86,30 @@ class CaptureObservation:
     image: np.ndarray | None = field(default=None, repr=False)
     disparity: np.ndarray | None = field(default=None, repr=False)
     rig: StereoRig | None = None
+    depth_support: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         if np.shape(self.centres_tag_m) != (len(self.detections), 3):
             raise ValueError(
                 f"centres_tag_m must be ({len(self.detections)}, 3) (got {np.shape(self.centres_tag_m)})"
             )
+        if self.depth_support is not None and np.shape(self.depth_support) != (len(self.detections),):
+            raise ValueError(
+                f"depth_support must be ({len(self.detections)},) (got {np.shape(self.depth_support)})"
+            )
+
+    def weak_depth(self) -> np.ndarray:
+        """(N,) bool: the detection's centre is missing, or its depth rests on less than
+        :data:`MIN_DEPTH_SUPPORT` of its mask (unknown support counts as enough)."""
+        weak = ~np.all(np.isfinite(self.centres_tag_m), axis=1)
+        support = self.depth_support
+        if support is None and self.disparity is not None and self.rig is not None:
+            from smallcrop_pipelines.fruitlets.centres import depth_supports
+
+            support = depth_supports(self.detections, self.disparity, self.rig)
+        if support is not None:
+            weak |= np.asarray(support, dtype=np.float64) < MIN_DEPTH_SUPPORT  # NaN: False
+        return weak
 
 
 #: A pairwise matcher: (earlier, later) -> pairs (detection id in earlier, detection id in later).
@@ -75,28 +122,103 @@ def hungarian_match(
     *,
     gate_m: float = DEFAULT_GATE_M,
     in_cluster_only: bool = False,
+    reprojection_tolerance: float | None = REPROJECTION_TOLERANCE,
 ) -> list[tuple[int, int]]:
-    """Minimum-distance one-to-one matching of tag-frame centres, pairs farther than ``gate_m`` dropped.
+    """Minimum-distance one-to-one matching of tag-frame centres, pairs farther than ``gate_m`` dropped,
+    then :func:`reprojection_match` among the detections left (``reprojection_tolerance=None``:
+    the first stage alone).
 
     Args:
         in_cluster_only: match only detections classified as in the tagged cluster (the growth
             model uses only those).
+        reprojection_tolerance: of the second stage (:data:`REPROJECTION_TOLERANCE`).
     """
+    ia = _candidates(previous, in_cluster_only, need_centre=True)
+    ib = _candidates(current, in_cluster_only, need_centre=True)
+    pairs: list[tuple[int, int]] = []
+    if ia.size and ib.size:
+        a, b = previous.centres_tag_m[ia], current.centres_tag_m[ib]
+        cost = np.linalg.norm(a[:, None, :] - b[None, :, :], axis=2)
+        pairs = _assign(cost, gate_m, ia, ib)
+    if reprojection_tolerance is not None:
+        pairs += reprojection_match(
+            previous, current, pairs, tolerance=reprojection_tolerance, in_cluster_only=in_cluster_only
+        )
+    return pairs
 
-    def usable(obs: CaptureObservation) -> np.ndarray:
-        ok = np.all(np.isfinite(obs.centres_tag_m), axis=1)
-        if in_cluster_only:
-            ok &= np.array([d.in_cluster for d in obs.detections], dtype=bool).reshape(-1)
-        return np.nonzero(ok)[0]
 
-    ia, ib = usable(previous), usable(current)
+def reprojection_match(
+    previous: CaptureObservation,
+    current: CaptureObservation,
+    taken: Sequence[tuple[int, int]] = (),
+    *,
+    tolerance: float = REPROJECTION_TOLERANCE,
+    in_cluster_only: bool = False,
+) -> list[tuple[int, int]]:
+    """One-to-one pairs among the detections not in ``taken``, by where each one's centre is seen
+    from the other capture.
+
+    For detections ``a`` (of ``previous``) and ``b`` where ``a``'s depth is weak
+    (:meth:`CaptureObservation.weak_depth`), the cost is ``b``'s tag-frame centre projected into
+    ``previous``'s image: its distance to ``a``'s mask centroid over ``a``'s equivalent radius
+    ``sqrt(area / pi)``; the same with the roles swapped where ``b``'s is weak; the smaller of the
+    two. Each needs only the *other* detection's centre, so a fruit whose depth is wrong or
+    missing in one capture is still paired when it is right in the other. Pairs costing more than
+    ``tolerance`` are dropped (:data:`REPROJECTION_TOLERANCE`).
+
+    Returns no pairs when either capture lacks its tag pose or its rig.
+    """
+    if any(o.T_camera_tag is None or o.rig is None for o in (previous, current)):
+        return []
+    used_a, used_b = {p for p, _ in taken}, {c for _, c in taken}
+    ia = np.array([i for i in _candidates(previous, in_cluster_only) if i not in used_a], dtype=np.int64)
+    ib = np.array([j for j in _candidates(current, in_cluster_only) if j not in used_b], dtype=np.int64)
     if ia.size == 0 or ib.size == 0:
         return []
-    a, b = previous.centres_tag_m[ia], current.centres_tag_m[ib]
-    cost = np.linalg.norm(a[:, None, :] - b[None, :, :], axis=2)
+    weak_a, weak_b = previous.weak_depth()[ia], current.weak_depth()[ib]
+    if not (weak_a.any() or weak_b.any()):
+        return []
+    seen_a = _silhouette_distance(previous, ia, current.centres_tag_m[ib])  # (len(ia), len(ib))
+    seen_b = _silhouette_distance(current, ib, previous.centres_tag_m[ia]).T
+    seen_a[~weak_a, :] = np.nan
+    seen_b[:, ~weak_b] = np.nan
+    cost = np.fmin(seen_a, seen_b)  # NaN: neither side weak with the other's centre known
+    return _assign(np.where(np.isfinite(cost), cost, np.inf), tolerance, ia, ib)
+
+
+def _candidates(obs: CaptureObservation, in_cluster_only: bool, need_centre: bool = False) -> np.ndarray:
+    ok = np.ones(len(obs.detections), dtype=bool)
+    if need_centre:
+        ok &= np.all(np.isfinite(obs.centres_tag_m), axis=1)
+    if in_cluster_only:
+        ok &= np.array([d.in_cluster for d in obs.detections], dtype=bool).reshape(-1)
+    return np.nonzero(ok)[0]
+
+
+def _assign(cost: np.ndarray, gate: float, ia: np.ndarray, ib: np.ndarray) -> list[tuple[int, int]]:
+    """Minimum-cost one-to-one pairs of ``cost`` (rows ``ia``, columns ``ib``) within ``gate``."""
     big = 1e6
-    rows, cols = linear_sum_assignment(np.where(cost <= gate_m, cost, big))
-    return [(int(ia[r]), int(ib[c])) for r, c in zip(rows, cols, strict=True) if cost[r, c] <= gate_m]
+    rows, cols = linear_sum_assignment(np.where(cost <= gate, cost, big))
+    return [(int(ia[r]), int(ib[c])) for r, c in zip(rows, cols, strict=True) if cost[r, c] <= gate]
+
+
+def _silhouette_distance(obs: CaptureObservation, rows: np.ndarray, points_tag: np.ndarray) -> np.ndarray:
+    """(len(rows), len(points)) distance of each tag-frame point, projected into ``obs``'s left
+    image, from each detection's mask centroid, in the detection's equivalent radii (NaN: the
+    point is unknown or not in front of the camera)."""
+    T, rig = obs.T_camera_tag, obs.rig
+    cam = np.asarray(points_tag, dtype=np.float64).reshape(-1, 3) @ T[:3, :3].T + T[:3, 3]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        z = np.where(cam[:, 2] > 0, cam[:, 2], np.nan)
+        uv = np.stack([rig.fx * cam[:, 0] / z + rig.cx, rig.fy * cam[:, 1] / z + rig.cy], axis=1)
+    out = np.empty((rows.size, uv.shape[0]))
+    for k, i in enumerate(rows):
+        det = obs.detections[int(i)]
+        ys, xs = np.nonzero(det.mask)
+        centroid = np.array([xs.mean() + det.origin[0], ys.mean() + det.origin[1]])
+        radius = max(np.sqrt(xs.size / np.pi), 0.5)
+        out[k] = np.linalg.norm(uv - centroid, axis=1) / radius
+    return out
 
 
 def track_id_for(obs: CaptureObservation, detection_id: int) -> str:

@@ -37,22 +37,41 @@ def fruit_centre_camera(
     Returns:
         The centre, or all-NaN when fewer than ``min_points`` mask pixels have a valid disparity.
     """
+    xs, ys, d, _ = _valid_mask_pixels(det, disparity, rig)
+    if xs.size < max(1, min_points):
+        return np.full(3, np.nan)
+    z = rig.fx * rig.baseline_m / d
+    x = (xs - rig.cx) * z / rig.fx
+    y = (ys - rig.cy) * z / rig.fy
+    return np.array([np.median(x), np.median(y), np.median(z)])
+
+
+def depth_support(det: FruitletDetection, disparity: np.ndarray, rig: StereoRig) -> float:
+    """Share (0–1) of a detection's mask pixels with a valid disparity: how well its centre's
+    depth is supported (SGBM leaves smooth, untextured fruit mostly invalid, and what is left there
+    is often an occluder's disparity carried over; see
+    :data:`~smallcrop_pipelines.fruitlets.association.MIN_DEPTH_SUPPORT`). 0 for an empty mask."""
+    xs, _, _, area = _valid_mask_pixels(det, disparity, rig)
+    return xs.size / area if area else 0.0
+
+
+def _valid_mask_pixels(
+    det: FruitletDetection, disparity: np.ndarray, rig: StereoRig
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """Full-image x, y and shifted disparity ``d + doffs`` (> 0) of the mask pixels with a valid
+    disparity, and the mask's area in px."""
     h, w = disparity.shape
     ox, oy = (int(v) for v in det.origin)
     mh, mw = det.mask.shape
     x0, y0, x1, y1 = max(ox, 0), max(oy, 0), min(ox + mw, w), min(oy + mh, h)
-    out = np.full(3, np.nan)
+    area = int(det.mask.sum())
     if x1 <= x0 or y1 <= y0:
-        return out
+        empty = np.empty(0)
+        return empty, empty, empty, area
     mask = det.mask[y0 - oy : y1 - oy, x0 - ox : x1 - ox]
     d = disparity[y0:y1, x0:x1].astype(np.float64) + rig.doffs_px
     ys, xs = np.nonzero(mask & np.isfinite(d) & (d > 0))
-    if xs.size < max(1, min_points):
-        return out
-    z = rig.fx * rig.baseline_m / d[ys, xs]
-    x = (xs + x0 - rig.cx) * z / rig.fx
-    y = (ys + y0 - rig.cy) * z / rig.fy
-    return np.array([np.median(x), np.median(y), np.median(z)])
+    return xs + x0, ys + y0, d[ys, xs], area
 
 
 def camera_to_tag(points_camera: np.ndarray, T_camera_tag: np.ndarray | None) -> np.ndarray:
@@ -62,6 +81,13 @@ def camera_to_tag(points_camera: np.ndarray, T_camera_tag: np.ndarray | None) ->
         return np.full_like(pts, np.nan)
     R, t = T_camera_tag[:3, :3], T_camera_tag[:3, 3]
     return (pts - t) @ R
+
+
+def depth_supports(
+    detections: Sequence[FruitletDetection], disparity: np.ndarray, rig: StereoRig
+) -> np.ndarray:
+    """(N,) :func:`depth_support` of every detection."""
+    return np.array([depth_support(d, disparity, rig) for d in detections], dtype=np.float64)
 
 
 def fruit_centres_tag(

@@ -5,7 +5,8 @@ An associator matches the fruitlets of an earlier and a later capture of the sam
 asset turns its pairwise matches into tracks with
 :func:`~smallcrop_pipelines.fruitlets.association.build_tracks`.
 
-* :class:`HungarianAssociator`: minimum-distance matching of tag-relative 3-D centres with a gate.
+* :class:`HungarianAssociator`: minimum-distance matching of tag-relative 3-D centres with a gate,
+  then the fruit left paired by reprojection (one's centre inside the other's silhouette).
 * :class:`AttentionalAssociator` (``gnn``): the attentional graph neural network of thesis §5.2.4
   (:mod:`smallcrop_pipelines.association`), with the project's shipped weights by default; with
   ``anchors: fill`` (``gnn+anchors`` in the benchmark) combined with the Hungarian pairs within a
@@ -23,7 +24,12 @@ from pydantic import Field
 from smallcrop_pipelines.association import ANCHOR_GATE_M, DEFAULT_PAIR_RULE
 from smallcrop_pipelines.association import DEFAULT_MATCH_THRESHOLD as DEFAULT_GNN_THRESHOLD
 from smallcrop_pipelines.association import DEFAULT_WEIGHTS as DEFAULT_GNN_WEIGHTS
-from smallcrop_pipelines.fruitlets.association import DEFAULT_GATE_M, CaptureObservation, hungarian_match
+from smallcrop_pipelines.fruitlets.association import (
+    DEFAULT_GATE_M,
+    REPROJECTION_TOLERANCE,
+    CaptureObservation,
+    hungarian_match,
+)
 
 
 class FruitletAssociator(dg.ConfigurableResource, ABC):
@@ -55,11 +61,33 @@ class HungarianAssociator(FruitletAssociator):
         ),
     )
 
+    reprojection_tolerance: float | None = Field(
+        default=REPROJECTION_TOLERANCE,
+        gt=0.0,
+        description=(
+            "Second stage for the fruit the 3-D gate left unmatched: pair them where one's centre, "
+            "projected into the other capture, lies within this many equivalent radii of the other's "
+            "mask centroid (1 = inside its silhouette). For fruit whose stereo depth failed in one "
+            "capture. null: the 3-D stage alone."
+        ),
+    )
+
     def match(self, previous: CaptureObservation, current: CaptureObservation) -> list[tuple[int, int]]:
-        return hungarian_match(previous, current, gate_m=self.gate_m, in_cluster_only=self.in_cluster_only)
+        return hungarian_match(
+            previous,
+            current,
+            gate_m=self.gate_m,
+            in_cluster_only=self.in_cluster_only,
+            reprojection_tolerance=self.reprojection_tolerance,
+        )
 
     def describe(self) -> dict[str, Any]:
-        return {"name": "hungarian", "gate_m": self.gate_m, "in_cluster_only": self.in_cluster_only}
+        return {
+            "name": "hungarian",
+            "gate_m": self.gate_m,
+            "in_cluster_only": self.in_cluster_only,
+            "reprojection_tolerance": self.reprojection_tolerance,
+        }
 
 
 class AttentionalAssociator(FruitletAssociator):
@@ -106,6 +134,15 @@ class AttentionalAssociator(FruitletAssociator):
         gt=0.0,
         description="Gate of the anchors (metres, tag frame; the default is derived from the rig and crop).",
     )
+    reprojection_tolerance: float | None = Field(
+        default=None,
+        gt=0.0,
+        description=(
+            "When set, the detections the network leaves unmatched are then paired by the Hungarian "
+            "baseline's reprojection stage with this tolerance (equivalent radii; 1 = inside the "
+            "silhouette). null (the default): the network's pairs alone."
+        ),
+    )
     device: str = Field(default="auto", description='"auto" (CUDA when available), "cpu", "cuda", ...')
 
     def _matcher(self) -> Any:
@@ -122,6 +159,7 @@ class AttentionalAssociator(FruitletAssociator):
             gate_m=self.gate_m,
             anchor_gate_m=0.0 if self.anchors == "off" else self.anchor_gate_m,
             anchor_mode="fill" if self.anchors == "off" else self.anchors,
+            reprojection_tolerance=self.reprojection_tolerance,
         )
 
     def describe(self) -> dict[str, Any]:
@@ -135,6 +173,7 @@ class AttentionalAssociator(FruitletAssociator):
             "gate_m": self.gate_m,
             "anchors": self.anchors,
             **({"anchor_gate_m": self.anchor_gate_m} if self.anchors != "off" else {}),
+            "reprojection_tolerance": self.reprojection_tolerance,
             "device": str(matcher.device),
         }
 

@@ -55,7 +55,7 @@ def test_identical_captures_are_matched_perfectly(labelled_captures):
 def test_against_an_empty_capture_everything_goes_to_the_dustbin(labelled_captures):
     matcher = GNNMatcher.load(DEFAULT_WEIGHTS, device="cpu")
     obs = labelled_captures[0].obs
-    empty = dataclasses.replace(obs, detections=[], centres_tag_m=np.zeros((0, 3)))
+    empty = dataclasses.replace(obs, detections=[], centres_tag_m=np.zeros((0, 3)), depth_support=None)
     for a, b in ((obs, empty), (empty, obs)):
         log_p, na, nb = matcher.log_assignment(a, b)
         p = np.exp(log_p)

@@ -3,6 +3,7 @@ import datetime as dt
 import numpy as np
 import pytest
 
+from smallcrop_pipelines.capture.rig import StereoRig
 from smallcrop_pipelines.fruitlets.association import CaptureObservation, build_tracks, hungarian_match
 from smallcrop_pipelines.fruitlets.detections import FruitletDetection
 
@@ -128,3 +129,80 @@ def test_fruit_centre_is_the_median_3d_point_of_the_mask_and_ignores_occluders()
     both = fruit_centres_tag([det, visible], disparity, rig, T)
     assert both.shape == (2, 3) and np.allclose(both[0], c - [0, 0, 0.25])
     assert np.all(np.isnan(fruit_centres_tag([det], disparity, rig, None)))
+
+
+RIG = StereoRig(640, 480, 500.0, 500.0, 320.0, 240.0, 320.0, 0.06)
+
+
+def _disc(centre_px, radius_px):
+    """A detection whose mask is a disc around ``centre_px``."""
+    yy, xx = np.mgrid[:480, :640]
+    return FruitletDetection.from_full_mask(
+        (xx - centre_px[0]) ** 2 + (yy - centre_px[1]) ** 2 <= radius_px**2, 0.9, True
+    )
+
+
+def _seen(day_offset, capture, points_m, support, T=None):
+    """An observation of fruit at tag-frame ``points_m`` (NaN rows: depth failed) from a camera
+    0.25 m in front of the tag (or pose ``T``), each seen as a 10 px disc where it projects."""
+    T = np.array([[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0.25], [0, 0, 0, 1]], float) if T is None else T
+    pts = np.asarray(points_m, float).reshape(-1, 3)
+    dets = []
+    for p in pts:
+        c = T[:3, :3] @ np.nan_to_num(p) + T[:3, 3]
+        dets.append(_disc((RIG.fx * c[0] / c[2] + RIG.cx, RIG.fy * c[1] / c[2] + RIG.cy), 10))
+    return CaptureObservation(
+        day=DAY + dt.timedelta(days=day_offset),
+        capture=capture,
+        tag_id=7,
+        detections=dets,
+        centres_tag_m=pts,
+        T_camera_tag=T,
+        rig=RIG,
+        depth_support=np.asarray(support, float),
+    )
+
+
+def test_reprojection_stage_pairs_a_fruit_whose_depth_failed_in_one_capture():
+    # fruit 0 everywhere; fruit 1 lost its depth in capture b: seen at the right pixel, centre
+    # 30 mm too near (an occluder's disparity) with little valid disparity on its mask
+    a = _seen(0, "a", [[0, 0, 0], [0.02, 0, 0]], [1.0, 1.0])
+    wrong = _seen(2, "b", [[0, 0, 0], [0.02, 0, 0]], [1.0, 0.2])
+    b = CaptureObservation(**{**wrong.__dict__, "centres_tag_m": np.array([[0, 0, 0], [0.0176, 0, -0.03]])})
+    assert sorted(hungarian_match(a, b)) == [(0, 0), (1, 1)]
+    assert hungarian_match(a, b, reprojection_tolerance=None) == [(0, 0)]  # the 3-D gate alone
+    # a depth that is well supported is trusted: the same wrong centre is not re-paired
+    trusted = CaptureObservation(**{**b.__dict__, "depth_support": np.array([1.0, 1.0])})
+    assert hungarian_match(a, trusted) == [(0, 0)]
+    # no centre at all: paired by where fruit 1 of capture a projects
+    missing = CaptureObservation(**{**b.__dict__, "centres_tag_m": np.array([[0, 0, 0], [np.nan] * 3])})
+    assert sorted(hungarian_match(a, missing)) == [(0, 0), (1, 1)]
+    # ... but not a fruit outside the silhouette (fruit 1 fell; another one is 8 mm beside it)
+    other = _seen(2, "c", [[0, 0, 0], [0.028, 0, 0]], [1.0, 0.0])
+    other = CaptureObservation(**{**other.__dict__, "centres_tag_m": np.array([[0, 0, 0], [np.nan] * 3])})
+    assert hungarian_match(a, other) == [(0, 0)]
+    # without the tag pose or the rig there is no second stage
+    no_rig = CaptureObservation(**{**missing.__dict__, "rig": None})
+    assert hungarian_match(a, no_rig) == [(0, 0)]
+
+
+def test_reprojection_stage_works_across_a_different_view():
+    # the second capture looks from 30 degrees to the side: the weak fruit's true centre
+    # projects into its silhouette there only if the pose is used
+    th = np.radians(30)
+    R = np.array([[np.cos(th), 0, np.sin(th)], [0, 1, 0], [-np.sin(th), 0, np.cos(th)]])
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, [0, 0, 0.25]
+    a = _seen(0, "a", [[0, 0, 0], [0.015, 0.005, 0.004]], [1.0, 1.0])
+    b = _seen(3, "b", [[0.0005, 0, 0], [np.nan] * 3], [1.0, 0.0], T=T)
+    # b's fruit 1 mask at the projection of its true centre
+    c = R @ np.array([0.015, 0.005, 0.004]) + T[:3, 3]
+    dets = list(b.detections)
+    dets[1] = _disc((RIG.fx * c[0] / c[2] + RIG.cx, RIG.fy * c[1] / c[2] + RIG.cy), 10)
+    b = CaptureObservation(**{**b.__dict__, "detections": dets})
+    assert sorted(hungarian_match(a, b)) == [(0, 0), (1, 1)]
+
+
+def test_depth_support_must_match_the_detections():
+    with pytest.raises(ValueError, match="depth_support"):
+        _seen(0, "a", [[0, 0, 0]], [1.0, 1.0])
