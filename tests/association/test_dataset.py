@@ -98,7 +98,9 @@ def test_a_capture_without_detections_still_makes_a_training_pair(labelled_captu
     from smallcrop_pipelines.association.train import TrainConfig, make_sample
 
     lab = labelled_captures[0]
-    empty_obs = dataclasses.replace(lab.obs, detections=[], centres_tag_m=np.zeros((0, 3)), depth_support=None)
+    empty_obs = dataclasses.replace(
+        lab.obs, detections=[], centres_tag_m=np.zeros((0, 3)), depth_support=None
+    )
     empty = record_from_labelled(LabelledCapture(empty_obs, np.zeros(0, np.int64), np.zeros(0, bool)), "x")
     other = record_from_labelled(labelled_captures[1], "x")
     for rng in (None, np.random.default_rng(0)):
