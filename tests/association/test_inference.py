@@ -111,3 +111,25 @@ def test_the_matcher_anchors_tight_hungarian_pairs_and_the_network_matches_what_
     assert matcher.anchors(previous, current, 0.004) == [(0, 0)]
     assert matcher.match(previous, current) == [(0, 0), (1, 1)]  # both right
     assert matcher.match(previous, current, anchor_mode="veto") == []
+
+
+def test_the_matcher_can_pair_what_the_network_leaves_by_reprojection():
+    from smallcrop_pipelines.association.gnn import AttentionalAssociationNet, GNNConfig
+    from smallcrop_pipelines.association.inference import GNNMatcher
+    from smallcrop_pipelines.fruitlets.association import CaptureObservation
+    from tests.fruitlets.test_association import _seen
+
+    # fruit 1 has no depth in the later capture and the network leaves it unmatched
+    previous = _seen(0, "a", [[0, 0, 0], [0.02, 0, 0]], [1.0, 1.0])
+    current = _seen(2, "b", [[0, 0, 0], [0.02, 0, 0]], [1.0, 0.0])
+    current = CaptureObservation(**{**current.__dict__, "centres_tag_m": np.array([[0, 0, 0], [np.nan] * 3])})
+    na, nb = nodes([True, True]), nodes([True, True])
+    log_p = log_p_of({(1, 1): 0.9, (2, 3): 0.9, (3, 2): 0.9}, 3, 3)
+    matcher = GNNMatcher(AttentionalAssociationNet(GNNConfig(dim=32, heads=4, layers=2)))
+    matcher.nodes = lambda obs: na if obs is previous else nb
+    matcher.log_assignment = lambda a, b: (log_p, na, nb)
+    assert matcher.match(previous, current) == [(0, 0)]
+    assert matcher.match(previous, current, reprojection_tolerance=1.0) == [(0, 0), (1, 1)]
+    matcher.reprojection_tolerance = 1.0
+    assert matcher.match(previous, current) == [(0, 0), (1, 1)]
+    assert matcher.match(previous, current, reprojection_tolerance=None) == [(0, 0)]
