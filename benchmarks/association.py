@@ -265,6 +265,7 @@ def train_ablations(folder: Path, log, training_cache: str | None = None) -> Non
 
     from smallcrop_pipelines.assets.association import association_model
     from smallcrop_pipelines.association import DEFAULT_WEIGHTS
+    from smallcrop_pipelines.association.dataset import LEGACY_SGBM_BAND
     from smallcrop_pipelines.association.train import load_weights
     from smallcrop_pipelines.resources.stores import stores_for_out
 
@@ -272,6 +273,9 @@ def train_ablations(folder: Path, log, training_cache: str | None = None) -> Non
     base = dict(info.get("asset_config") or {})
     if not base:
         raise SystemExit(f"{DEFAULT_WEIGHTS} records no asset_config: cannot repeat its training")
+    # weights trained before the band was a setting used the legacy one
+    band = dict(zip(("sgbm_working_distance_m", "sgbm_depth_tolerance"), LEGACY_SGBM_BAND, strict=True))
+    base = {**band, **base}
     folder.mkdir(parents=True, exist_ok=True)
     for name, (_, switch) in ABLATIONS.items():
         target = folder / f"{name}.pt"
@@ -290,6 +294,7 @@ def run(args, log) -> dict:
     import torch
 
     from smallcrop_pipelines.association import DEFAULT_WEIGHTS
+    from smallcrop_pipelines.association.dataset import SGBM_BAND
     from smallcrop_pipelines.association.inference import GNNMatcher
 
     weights = Path(args.weights)
@@ -311,6 +316,7 @@ def run(args, log) -> dict:
         "seed_set": "development" if args.development else "evaluation",
         "clusters": args.clusters,
         "anchor_gate_m": ANCHOR_GATE_M,
+        "sgbm_band": list(SGBM_BAND),
         "classical_segmenter": segmenter_fingerprint(),
         "models": {k: v[1] for k, v in models.items()},
         "settings": {},
@@ -415,7 +421,8 @@ def format_result(r: dict, threshold: float) -> str:
             else "(evaluation seeds: never used for training or for choices)"
         )
         + "; every pair of days of a tag. Disparity: the pipeline's default "
-        "SGBM on the rendered pair; tag pose by `tag_pose_from_stereo` (robust plane); fruit centres in the "
+        f"SGBM on the rendered pair over its fruitlet depth band ({r.get('sgbm_band', ['?', '?'])[0]} m "
+        f"± {r.get('sgbm_band', ['?', 0])[1]:.0%}); tag pose by `tag_pose_from_stereo` (robust plane); fruit centres in the "
         "tag frame: the median 3-D point of each mask's valid disparities "
         "(`smallcrop_pipelines.fruitlets.centres.fruit_centre_camera`). "
         "Detections: the truth masks with a detector's faults (misses, ±1 px masks, 3 % wrong classes), "

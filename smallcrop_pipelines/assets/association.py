@@ -20,6 +20,7 @@ import dagster as dg
 from pydantic import Field
 
 from smallcrop_pipelines.resources.stores import ArrayStoreResource
+from smallcrop_pipelines.stereo.disparity import FRUITLET_DEPTH_TOLERANCE, FRUITLET_WORKING_DISTANCE_M
 
 GROUP = "association"
 WEIGHTS_NAME = "association_gnn.pt"
@@ -48,6 +49,20 @@ class AssociationTrainingConfig(dg.Config):
     disparity: str = Field(
         default="sgbm",
         description="Disparity of the simulated captures: 'sgbm' (the pipeline's default backend) or 'depth' (+ noise).",
+    )
+    sgbm_working_distance_m: float = Field(
+        default=FRUITLET_WORKING_DISTANCE_M,
+        gt=0.0,
+        description="Working distance of the SGBM depth band (the pipeline's fruitlet default).",
+    )
+    sgbm_depth_tolerance: float = Field(
+        default=FRUITLET_DEPTH_TOLERANCE,
+        gt=0.0,
+        lt=1.0,
+        description=(
+            "Relative half-width of that band. The shipped weights were trained with 0.3 m and 1/3 "
+            "(the data sets before 2026-12-18; their model card)."
+        ),
     )
     detector_faults: str = Field(
         default="mixed",
@@ -193,6 +208,7 @@ def association_model(
                 disparity=config.disparity,
                 detector=detector,
                 noise=noise,
+                sgbm_band=(config.sgbm_working_distance_m, config.sgbm_depth_tolerance),
             )
         return result
 
@@ -250,6 +266,7 @@ def association_model(
             "clusters_per_season": config.clusters_per_season,
             "days": config.days,
             "disparity": config.disparity,
+            "sgbm_band": [config.sgbm_working_distance_m, config.sgbm_depth_tolerance],
             "simulator": simulator_fingerprint(),
             "level_cycle": config.level_cycle,
             "detector_faults": config.detector_faults,

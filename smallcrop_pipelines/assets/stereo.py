@@ -18,6 +18,7 @@ from smallcrop_pipelines.capture.rig import StereoRig, UnrectifiedRig, rig_from_
 from smallcrop_pipelines.resources.cameras import ReplayStereoCamera
 from smallcrop_pipelines.resources.disparity import DisparityBackend
 from smallcrop_pipelines.resources.stores import ArrayStoreResource, TableStoreResource
+from smallcrop_pipelines.stereo.disparity import FRUITLET_DEPTH_TOLERANCE, FRUITLET_WORKING_DISTANCE_M
 from smallcrop_pipelines.stereo.rectify import rectification_for, rectify_pair
 from smallcrop_pipelines.stereo.reproject import points_from_disparity
 
@@ -33,8 +34,8 @@ class StereoConfig(dg.Config):
     backend derives its search range from the rig and these.
     """
 
-    fruitlets_working_distance_m: float = 0.265
-    fruitlets_depth_tolerance: float = 0.4
+    fruitlets_working_distance_m: float = FRUITLET_WORKING_DISTANCE_M
+    fruitlets_depth_tolerance: float = FRUITLET_DEPTH_TOLERANCE
     sorghum_working_distance_m: float = 0.3
     #: ``None``: the disparity backend's own band.
     sorghum_depth_tolerance: float | None = None

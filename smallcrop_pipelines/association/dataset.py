@@ -45,6 +45,7 @@ from smallcrop_pipelines.fruitlets.centres import depth_supports, fruit_centres_
 from smallcrop_pipelines.fruitlets.detections import FruitletDetection
 from smallcrop_pipelines.fruitlets.tags import TagDetection, detect_tags, tag_pose_from_stereo
 from smallcrop_pipelines.sim.season import SeasonLevels
+from smallcrop_pipelines.stereo.disparity import FRUITLET_DEPTH_TOLERANCE, FRUITLET_WORKING_DISTANCE_M
 
 #: Bumped whenever what a record holds or how it is made changes (invalidates caches).
 DATASET_VERSION = 4
@@ -275,20 +276,24 @@ def noisy_disparity(
 DISPARITY_SOURCES = ("sgbm", "depth")
 #: The SGBM backend's defaults (``resources.disparity.SgbmDisparity``); matching is at half of
 #: 1440 px width, so smaller captures are matched at a proportionally finer scale.
-SGBM_WORKING_DISTANCE_M = 0.3
 SGBM_BLOCK_SIZE_PX = 5
+#: The depth band (working distance m, relative tolerance) SGBM searches: the pipeline's fruitlet
+#: band by default (:data:`~smallcrop_pipelines.stereo.disparity.FRUITLET_WORKING_DISTANCE_M`).
+SGBM_BAND = (FRUITLET_WORKING_DISTANCE_M, FRUITLET_DEPTH_TOLERANCE)
+#: The band of the data sets made before 2026-12-18 (the shipped weights were trained on it):
+#: 0.3 m ± 1/3, 0.2–0.4 m, which misses fruit and tags nearer than 0.2 m (the simulator holds
+#: the camera 0.2–0.35 m from the cluster). Keys of seasons with this band stay as they were.
+LEGACY_SGBM_BAND = (0.3, 1.0 / 3.0)
 
 
-def sgbm_disparity_of(left: np.ndarray, right: np.ndarray, rig: StereoRig) -> np.ndarray:
-    """(H, W) float32 disparity of a rendered pair as the pipeline's default SGBM backend computes it."""
-    from smallcrop_pipelines.stereo.disparity import (
-        DEPTH_TOLERANCE,
-        MIN_TEXTURE_SNR,
-        sgbm_disparity,
-        working_range_px,
-    )
+def sgbm_disparity_of(
+    left: np.ndarray, right: np.ndarray, rig: StereoRig, band: tuple[float, float] = SGBM_BAND
+) -> np.ndarray:
+    """(H, W) float32 disparity of a rendered pair as the pipeline's default SGBM backend computes
+    it, over the depth band ``band`` (working distance m, relative tolerance)."""
+    from smallcrop_pipelines.stereo.disparity import MIN_TEXTURE_SNR, sgbm_disparity, working_range_px
 
-    min_d, num_d = working_range_px(rig, SGBM_WORKING_DISTANCE_M, DEPTH_TOLERANCE)
+    min_d, num_d = working_range_px(rig, *band)
     downscale = max(1, int(round(2 * rig.width / 1440)))
     return sgbm_disparity(
         left,
@@ -343,8 +348,10 @@ def labelled_capture(
     noise: DetectionNoise = DetectionNoise(),
     detector: str = "truth",
     disparity: str = "sgbm",
+    sgbm_band: tuple[float, float] = SGBM_BAND,
 ) -> LabelledCapture | None:
-    """The observation and truth of one :class:`~smallcrop_pipelines.sim.season.SeasonCapture`.
+    """The observation and truth of one :class:`~smallcrop_pipelines.sim.season.SeasonCapture`
+    (``sgbm_band``: the depth band of :func:`sgbm_disparity_of`).
 
     Returns None when the tag is not found in the left image (the pipeline would reject the capture).
     """
@@ -363,7 +370,7 @@ def labelled_capture(
         return None
     tag = tags[0]
     if source == "sgbm":
-        disparity = sgbm_disparity_of(view.left, view.right, rig)
+        disparity = sgbm_disparity_of(view.left, view.right, rig, sgbm_band)
     else:
         disparity = noisy_disparity(view.depth_m, rig, rng, noise)
     T = tag_pose_from_stereo(tag, disparity, rig)
@@ -770,6 +777,7 @@ class SeasonSpec:
     noise: DetectionNoise | NoiseMix = DetectionNoise()
     detector: str = "truth"
     disparity: str = "sgbm"
+    sgbm_band: tuple[float, float] = SGBM_BAND
 
     def key(self) -> str:
         text = json.dumps(
@@ -784,6 +792,11 @@ class SeasonSpec:
                 "simulator": simulator_fingerprint(),
                 **({"detector": self.detector} if self.detector != "truth" else {}),
                 "disparity": self.disparity,
+                **(
+                    {"sgbm_band": list(self.sgbm_band)}
+                    if self.disparity == "sgbm" and tuple(self.sgbm_band) != LEGACY_SGBM_BAND
+                    else {}
+                ),
             },
             sort_keys=True,
         )
@@ -806,7 +819,7 @@ def labelled_season(spec: SeasonSpec) -> Iterator[LabelledCapture]:
     mix = np.random.default_rng([spec.seed, 78]) if isinstance(spec.noise, NoiseMix) else None
     for cap in caps:
         noise = spec.noise.pick(mix) if mix is not None else spec.noise
-        lab = labelled_capture(cap, rng, noise, spec.detector, spec.disparity)
+        lab = labelled_capture(cap, rng, noise, spec.detector, spec.disparity, tuple(spec.sgbm_band))
         if lab is not None:
             yield lab
 
@@ -890,6 +903,7 @@ def season_specs(
     noise: DetectionNoise | NoiseMix = DetectionNoise(),
     detector: str = "truth",
     disparity: str = "sgbm",
+    sgbm_band: tuple[float, float] = SGBM_BAND,
 ) -> list[SeasonSpec]:
     """``count`` seasons with seeds ``first_seed, first_seed + 1, ...``; season ``k`` has the levels
     ``level_cycle[k % len(level_cycle)]`` (names of :data:`LEVELS`)."""
@@ -909,6 +923,7 @@ def season_specs(
                 noise,
                 detector,
                 disparity,
+                tuple(sgbm_band),
             )
         )
     return out

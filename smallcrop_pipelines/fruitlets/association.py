@@ -52,7 +52,11 @@ REPROJECTION_TOLERANCE = 1.0
 #: the grossly wrong ones mostly had under 0.4 — SGBM's texture test leaves a smooth fruit mostly
 #: invalid, and the few values left on it are often an occluder's carried over. Letting every
 #: leftover pair in instead cost precision in the hard setting (a fruit hidden behind one that
-#: fell, seen the day after, lies inside the fallen one's silhouette).
+#: fell, seen the day after, lies inside the fallen one's silhouette). Keeping weak-depth
+#: detections out of the 3-D stage (so that they meet only in this one) was worse on the
+#: development seeds (233 → 231 of 244 target fruit right at the default setting, 223 → 217 of 262
+#: in the hard one): their centres are often right, and in 3-D they match fruit that moved along
+#: the line of sight, which the silhouette test cannot.
 MIN_DEPTH_SUPPORT = 0.5
 
 

@@ -30,6 +30,12 @@ from smallcrop_pipelines.capture.rig import StereoRig
 #: Relative half-width of the depth band around the working distance (see :func:`depth_range_m`).
 DEPTH_TOLERANCE = 1.0 / 3.0
 
+#: The fruitlet section's band (the pipeline's ``StereoConfig`` defaults): a hand-held capture is
+#: taken at about 0.2–0.35 m from the cluster, whose fruit hang up to a few centimetres in front
+#: of and behind its tag: 0.265 m ± 40 % covers 0.16–0.37 m.
+FRUITLET_WORKING_DISTANCE_M = 0.265
+FRUITLET_DEPTH_TOLERANCE = 0.4
+
 #: Disparity margin (px) added at both ends of a range: SGBM cannot interpolate a sub-pixel
 #: disparity at the ends of its range, and a match exactly at an end is usually a clipped one.
 RANGE_MARGIN_PX = 1
