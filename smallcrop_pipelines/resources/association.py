@@ -8,9 +8,10 @@ asset turns its pairwise matches into tracks with
 * :class:`HungarianAssociator`: minimum-distance matching of tag-relative 3-D centres with a gate,
   then the fruit left paired by reprojection (one's centre inside the other's silhouette).
 * :class:`AttentionalAssociator` (``gnn``): the attentional graph neural network of thesis §5.2.4
-  (:mod:`smallcrop_pipelines.association`), with the project's shipped weights by default; with
-  ``anchors: fill`` (``gnn+anchors`` in the benchmark) combined with the Hungarian pairs within a
-  tight gate (:data:`~smallcrop_pipelines.association.ANCHOR_GATE_M`), which it accepts first.
+  (:mod:`smallcrop_pipelines.association`), with the project's shipped weights by default; by
+  default (``gnn+anchors+reprojection`` in the benchmark) combined with the Hungarian pairs within
+  a tight gate (:data:`~smallcrop_pipelines.association.ANCHOR_GATE_M`), which it accepts first
+  (``anchors: fill``), and the baseline's reprojection stage for what the network leaves.
 """
 
 from __future__ import annotations
@@ -122,11 +123,11 @@ class AttentionalAssociator(FruitletAssociator):
         description="Pairs whose tag-frame centres are farther apart never match (metres; 0: no gate).",
     )
     anchors: Literal["off", "fill", "veto"] = Field(
-        default="off",
+        default="fill",
         description=(
-            "Geometric anchors: the Hungarian pairs within anchor_gate_m. 'fill': accepted first, the "
-            "network's mutual best pairs among the remaining detections; 'veto': the network's pairs "
-            "minus those that contradict an anchor; 'off': the network alone."
+            "Geometric anchors: the Hungarian pairs within anchor_gate_m. 'fill' (the default): "
+            "accepted first, the network's mutual best pairs among the remaining detections; 'veto': "
+            "the network's pairs minus those that contradict an anchor; 'off': the network alone."
         ),
     )
     anchor_gate_m: float = Field(
@@ -135,12 +136,12 @@ class AttentionalAssociator(FruitletAssociator):
         description="Gate of the anchors (metres, tag frame; the default is derived from the rig and crop).",
     )
     reprojection_tolerance: float | None = Field(
-        default=None,
+        default=REPROJECTION_TOLERANCE,
         gt=0.0,
         description=(
-            "When set, the detections the network leaves unmatched are then paired by the Hungarian "
-            "baseline's reprojection stage with this tolerance (equivalent radii; 1 = inside the "
-            "silhouette). null (the default): the network's pairs alone."
+            "The detections the network leaves unmatched are then paired by the Hungarian baseline's "
+            "reprojection stage with this tolerance (equivalent radii; 1 = inside the silhouette). "
+            "null: the network's (and anchors') pairs alone."
         ),
     )
     device: str = Field(default="auto", description='"auto" (CUDA when available), "cpu", "cuda", ...')

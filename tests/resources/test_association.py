@@ -3,6 +3,7 @@
 import pytest
 
 from smallcrop_pipelines.association import ANCHOR_GATE_M
+from smallcrop_pipelines.fruitlets.association import REPROJECTION_TOLERANCE
 from smallcrop_pipelines.resources.association import ASSOCIATION_BACKENDS, AttentionalAssociator
 
 
@@ -28,21 +29,36 @@ def recording(monkeypatch):
 
 
 @pytest.mark.parametrize(
-    "config,gate,mode",
+    "config,gate,mode,tolerance",
     [
-        ({}, 0.0, "fill"),
-        ({"anchors": "fill"}, ANCHOR_GATE_M, "fill"),
-        ({"anchors": "veto", "anchor_gate_m": 0.003}, 0.003, "veto"),
+        ({}, ANCHOR_GATE_M, "fill", REPROJECTION_TOLERANCE),  # the defaults: gnn+anchors+reprojection
+        ({"anchors": "off", "reprojection_tolerance": None}, 0.0, "fill", None),  # the network alone
+        ({"anchors": "veto", "anchor_gate_m": 0.003}, 0.003, "veto", REPROJECTION_TOLERANCE),
     ],
 )
-def test_the_gnn_associator_passes_its_anchor_settings(recording, config, gate, mode):
+def test_the_gnn_associator_passes_its_anchor_and_reprojection_settings(
+    recording, config, gate, mode, tolerance
+):
     assoc = ASSOCIATION_BACKENDS["gnn"](**config)
     assert isinstance(assoc, AttentionalAssociator)
     assoc.match(None, None)
-    assert recording.calls[-1]["anchor_gate_m"] == gate and recording.calls[-1]["anchor_mode"] == mode
+    call = recording.calls[-1]
+    assert call["anchor_gate_m"] == gate and call["anchor_mode"] == mode
+    assert call["reprojection_tolerance"] == tolerance
     info = assoc.describe()
-    assert info["anchors"] == config.get("anchors", "off")
+    assert info["anchors"] == config.get("anchors", "fill")
     assert ("anchor_gate_m" in info) == (info["anchors"] != "off")
+    assert info["reprojection_tolerance"] == tolerance
+
+
+def test_the_hungarian_associator_passes_its_reprojection_tolerance(monkeypatch):
+    import smallcrop_pipelines.resources.association as module
+
+    calls = []
+    monkeypatch.setattr(module, "hungarian_match", lambda a, b, **kw: calls.append(kw) or [])
+    ASSOCIATION_BACKENDS["hungarian"]().match(None, None)
+    ASSOCIATION_BACKENDS["hungarian"](reprojection_tolerance=None).match(None, None)
+    assert [c["reprojection_tolerance"] for c in calls] == [REPROJECTION_TOLERANCE, None]
 
 
 def test_an_unknown_anchor_mode_is_refused():
