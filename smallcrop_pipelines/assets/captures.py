@@ -21,7 +21,12 @@ from pathlib import Path
 
 import dagster as dg
 
-from smallcrop_pipelines.assets.batch import DATA_VERSION_TAG, RANGE_END_TAG, RANGE_START_TAG
+from smallcrop_pipelines.assets.batch import (
+    CAPTURE_BACKFILL,
+    DATA_VERSION_TAG,
+    RANGE_END_TAG,
+    RANGE_START_TAG,
+)
 from smallcrop_pipelines.capture.layout import (
     CaptureRef,
     CaptureVersions,
@@ -33,6 +38,15 @@ from smallcrop_pipelines.resources.cameras import ReplayStereoCamera
 from smallcrop_pipelines.resources.stores import TableStoreResource
 
 CAPTURES = dg.DynamicPartitionsDefinition(name="captures")
+
+
+def capture_asset(**kwargs):
+    """``dg.asset`` for a per-capture stage: partitioned by :data:`CAPTURES`, a range of captures
+    run as one batch (:data:`~smallcrop_pipelines.assets.batch.CAPTURE_BACKFILL`); ``kwargs`` go
+    to ``dg.asset``."""
+    return dg.asset(partitions_def=CAPTURES, backfill_policy=CAPTURE_BACKFILL, **kwargs)
+
+
 STEREO_SECTIONS = ("fruitlets", "sorghum")
 
 # Asset keys of the per-capture assets and the input each one depends on. The stereo chain

@@ -24,8 +24,8 @@ import dagster as dg
 import numpy as np
 import pandas as pd
 
-from smallcrop_pipelines.assets.batch import CAPTURE_BACKFILL, CaptureOutput, materialize_captures
-from smallcrop_pipelines.assets.captures import CAPTURES
+from smallcrop_pipelines.assets.batch import CaptureOutput, materialize_captures
+from smallcrop_pipelines.assets.captures import capture_asset
 from smallcrop_pipelines.assets.metadata import markdown_table, preview, timed
 from smallcrop_pipelines.assets.stereo import _rig_of, disparities, rectified_frames
 from smallcrop_pipelines.errors import InputError
@@ -50,9 +50,7 @@ def _tags_from_arrays(arrays: dict[str, np.ndarray]) -> list[TagDetection]:
     ]
 
 
-@dg.asset(
-    partitions_def=CAPTURES,
-    backfill_policy=CAPTURE_BACKFILL,
+@capture_asset(
     group_name=GROUP,
     code_version="1",
     deps=[rectified_frames],
@@ -118,9 +116,7 @@ def _overlay(image: np.ndarray, detections: list[FruitletDetection], tag: TagDet
     return out
 
 
-@dg.asset(
-    partitions_def=CAPTURES,
-    backfill_policy=CAPTURE_BACKFILL,
+@capture_asset(
     group_name=GROUP,
     code_version="1",
     deps=[cluster_tags, disparities],
@@ -189,9 +185,7 @@ def _day_and_name(frame_attrs: dict) -> tuple[dt.date | None, str]:
     return day, Path(frame_attrs["relpath"]).name
 
 
-@dg.asset(
-    partitions_def=CAPTURES,
-    backfill_policy=CAPTURE_BACKFILL,
+@capture_asset(
     group_name=GROUP,
     code_version="2",
     deps=[fruitlet_masks],

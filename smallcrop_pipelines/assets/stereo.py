@@ -10,8 +10,8 @@ import dagster as dg
 import numpy as np
 import pandas as pd
 
-from smallcrop_pipelines.assets.batch import CAPTURE_BACKFILL, CaptureOutput, materialize_captures
-from smallcrop_pipelines.assets.captures import CAPTURES
+from smallcrop_pipelines.assets.batch import CaptureOutput, materialize_captures
+from smallcrop_pipelines.assets.captures import capture_asset
 from smallcrop_pipelines.assets.metadata import preview, timed
 from smallcrop_pipelines.capture.layout import capture_versions
 from smallcrop_pipelines.capture.rig import StereoRig, UnrectifiedRig, rig_from_dict
@@ -56,9 +56,7 @@ def _rig_of(arrays: ArrayStoreResource, key: str) -> tuple[StereoRig, dict]:
     return rig, attrs
 
 
-@dg.asset(
-    partitions_def=CAPTURES,
-    backfill_policy=CAPTURE_BACKFILL,
+@capture_asset(
     group_name=GROUP,
     code_version="1",
     kinds={"zarr"},
@@ -115,9 +113,7 @@ def _rectify(camera: ReplayStereoCamera, arrays: ArrayStoreResource, key: str) -
     )
 
 
-@dg.asset(
-    partitions_def=CAPTURES,
-    backfill_policy=CAPTURE_BACKFILL,
+@capture_asset(
     group_name=GROUP,
     code_version="1",
     deps=[rectified_frames],
@@ -187,9 +183,7 @@ def _disparity(
     )
 
 
-@dg.asset(
-    partitions_def=CAPTURES,
-    backfill_policy=CAPTURE_BACKFILL,
+@capture_asset(
     group_name=GROUP,
     code_version="1",
     deps=[disparities],
@@ -249,9 +243,7 @@ def _stereo_rows(arrays: ArrayStoreResource, key: str) -> CaptureOutput:
     )
 
 
-@dg.asset(
-    partitions_def=CAPTURES,
-    backfill_policy=CAPTURE_BACKFILL,
+@capture_asset(
     group_name=GROUP,
     code_version="1",
     deps=[disparities],
@@ -286,9 +278,7 @@ def _points(arrays: ArrayStoreResource, key: str) -> CaptureOutput:
     return CaptureOutput(metadata={"capture": frame_attrs["relpath"], "points": int(valid.sum())})
 
 
-@dg.asset(
-    partitions_def=CAPTURES,
-    backfill_policy=CAPTURE_BACKFILL,
+@capture_asset(
     group_name=GROUP,
     code_version="1",
     kinds={"zarr"},
