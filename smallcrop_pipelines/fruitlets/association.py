@@ -219,9 +219,11 @@ def _silhouette_distance(obs: CaptureObservation, rows: np.ndarray, points_tag: 
     for k, i in enumerate(rows):
         det = obs.detections[int(i)]
         ys, xs = np.nonzero(det.mask)
+        if xs.size == 0:
+            out[k] = np.nan
+            continue
         centroid = np.array([xs.mean() + det.origin[0], ys.mean() + det.origin[1]])
-        radius = max(np.sqrt(xs.size / np.pi), 0.5)
-        out[k] = np.linalg.norm(uv - centroid, axis=1) / radius
+        out[k] = np.linalg.norm(uv - centroid, axis=1) / max(np.sqrt(xs.size / np.pi), 0.5)
     return out
 
 
