@@ -176,7 +176,12 @@ def pairs_of(caps: list, season_of: list[int]) -> list[tuple[int, int]]:
 
 
 def evaluate_gnn(
-    matcher, caps, pairs, per_pair: dict[str, list] | None = None, threshold: float | None = None
+    matcher,
+    caps,
+    pairs,
+    per_pair: dict[str, list] | None = None,
+    threshold: float | None = None,
+    timed: bool = True,
 ) -> tuple[dict[str, dict[float, dict[str, float]]], list[float]]:
     """Metrics per pair rule (:data:`RULES`) and threshold, and the per-pair milliseconds of
     ``match`` with the default rule (fresh features for every pair). ``per_pair[rule]`` (for the
@@ -189,13 +194,14 @@ def evaluate_gnn(
     ms = []
     for a, b in pairs:
         ca, cb = caps[a], caps[b]
-        best = float("inf")
-        for _ in range(3):  # best of 3: the machine is shared
-            matcher._nodes.clear()
-            start = time.perf_counter()
-            matcher.match(ca.obs, cb.obs)
-            best = min(best, (time.perf_counter() - start) * 1000)
-        ms.append(best)
+        if timed:
+            best = float("inf")
+            for _ in range(3):  # best of 3: the machine is shared
+                matcher._nodes.clear()
+                start = time.perf_counter()
+                matcher.match(ca.obs, cb.obs)
+                best = min(best, (time.perf_counter() - start) * 1000)
+            ms.append(best)
         log_p, na, nb = matcher.log_assignment(ca.obs, cb.obs)
         anchors = {g: matcher.anchors(ca.obs, cb.obs, g) for g in {v[2] for v in RULES.values()}}
         for t in THRESHOLDS:
@@ -349,10 +355,14 @@ def run(args, log) -> dict:
         entry["hungarian"] = {**h, "ms_median": statistics.median(h_ms)}
         for name, matcher in matchers.items():
             matcher.threads = 1
+            # the ablations' timings would be the shipped network's: not measured again
             metrics, ms1 = evaluate_gnn(
-                matcher, caps, pairs, per_pair if name == "gnn" else None, args.threshold
+                matcher, caps, pairs, per_pair if name == "gnn" else None, args.threshold, timed=name == "gnn"
             )
-            entry["models"][name] = {"thresholds": metrics, "ms_median_1thread": statistics.median(ms1)}
+            entry["models"][name] = {
+                "thresholds": metrics,
+                "ms_median_1thread": statistics.median(ms1) if ms1 else None,
+            }
             if name == "gnn":
                 matcher.threads = None  # torch's default
                 _, ms2 = evaluate_gnn(matcher, caps, pairs)
