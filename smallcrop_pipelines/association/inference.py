@@ -107,6 +107,11 @@ def select_pairs(
     return out
 
 
+#: Default of :meth:`GNNMatcher.match`'s ``reprojection_tolerance``: the matcher's own setting
+#: (None there means "no reprojection stage").
+MATCHER_SETTING = object()
+
+
 class GNNMatcher:
     """A trained network as a :data:`~smallcrop_pipelines.fruitlets.association.Matcher`."""
 
@@ -202,7 +207,7 @@ class GNNMatcher:
         gate_m: float | None = None,
         anchor_gate_m: float | None = None,
         anchor_mode: str | None = None,
-        reprojection_tolerance: float | None | str = "matcher",
+        reprojection_tolerance: float | None | object = MATCHER_SETTING,
     ) -> list[tuple[int, int]]:
         """Pairs (detection id in ``previous``, detection id in ``current``).
 
@@ -210,20 +215,23 @@ class GNNMatcher:
         (:data:`PAIR_RULES`), whose tag-frame centres, where both are known, are at most ``gate_m``
         apart; with ``anchor_gate_m > 0`` combined with the Hungarian pairs within that gate as
         ``anchor_mode`` says (:func:`select_pairs`); with a ``reprojection_tolerance`` the
-        detections left are then paired by reprojection. None (``"matcher"`` for the tolerance):
-        the matcher's settings.
+        detections left are then paired by reprojection (None: not). Arguments left out: the
+        matcher's settings.
         """
-        tol = self.reprojection_tolerance if reprojection_tolerance == "matcher" else reprojection_tolerance
+        rule = self.rule if rule is None else rule
+        tol = (
+            self.reprojection_tolerance
+            if reprojection_tolerance is MATCHER_SETTING
+            else reprojection_tolerance
+        )
         pairs = self._network_pairs(previous, current, threshold, rule, gate_m, anchor_gate_m, anchor_mode)
         if tol is None:
             return pairs
-        rule = self.rule if rule is None else rule
         return pairs + reprojection_match(
             previous, current, pairs, tolerance=float(tol), in_cluster_only=rule == "both"
         )
 
-    def _network_pairs(self, previous, current, threshold, rule, gate_m, anchor_gate_m, anchor_mode):
-        rule = self.rule if rule is None else rule
+    def _network_pairs(self, previous, current, threshold, rule: str, gate_m, anchor_gate_m, anchor_mode):
         anchor_gate_m = self.anchor_gate_m if anchor_gate_m is None else float(anchor_gate_m)
         anchor_mode = self.anchor_mode if anchor_mode is None else anchor_mode
         anchors = self.anchors(previous, current, anchor_gate_m)
