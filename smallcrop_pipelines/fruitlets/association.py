@@ -10,8 +10,8 @@ capture, so a fruitlet is never in two tracks of one capture.
 
 :func:`hungarian_match` is the baseline matcher: minimum total distance between tag-relative
 3-D centres, with a distance gate; then (:func:`reprojection_match`) the fruit still unmatched are
-paired where one's centre, seen from the other capture, falls inside the other's silhouette — for
-fruit whose stereo depth failed in one of the two captures.
+paired where one's centre, seen from the other capture, falls on the other's silhouette (within two
+radii of its centre) — for fruit whose stereo depth failed in one of the two captures.
 """
 
 from __future__ import annotations
@@ -32,11 +32,19 @@ from smallcrop_pipelines.fruitlets.tags import TagDetection
 DEFAULT_GATE_M = 0.008
 #: Second stage of the Hungarian baseline (:func:`reprojection_match`): a fruit's centre from one
 #: capture, projected into the other, must land within this many equivalent radii
-#: (``sqrt(area / pi)``) of the other detection's mask centroid. A sphere's centre projects onto
-#: its silhouette's centre, so 1.0 means "inside the silhouette": the lateral budget of an
-#: undisturbed fruit between two days (growth, sway, tag pose; ``ANCHOR_GATE_M``'s ~3 mm) is below
-#: the radius of all but the smallest fruitlets, while a neighbour's centre lies at least a
-#: radius outside it unless hidden straight behind it.
+#: (``sqrt(area / pi)``) of the other detection's mask centroid. Two radii: a neighbour of the
+#: same size touching the fruit has its centre two radii from the fruit's, so inside that a
+#: projected centre is nearer to this fruit than to any neighbour it does not hide; and the
+#: budget of one fruit between two days fills about that much — its mask centroid leaves the
+#: centre's projection when part of it is hidden (up to ~0.4 r for half a disc), the stored centre
+#: is the visible surface's (~0.7 r in front of the centre, so from another viewpoint it shifts
+#: sideways by up to that), and growth, sway and the tag pose add ~1–3 mm (``ANCHOR_GATE_M``),
+#: 0.3–1 r for a 3–5 mm radius. On the development seeds (truth detector with its faults; 304–309
+#: and 310–313 default, 304–309 and 302–303 hard) the target fruit right went 96.6 / 93.7 / 77.1
+#: / 77.9 % with 1.0 radii (the first version: "inside the silhouette"), 98.2 / 94.9 / 79.6 /
+#: 78.5 % with 2.0, 98.6 / 95.9 / 80.4 / 82.9 % with 3.0 but with more pairs of a fruit that was
+#: gone (5 against 2 in the hard setting); the true pairs the first version missed were mostly
+#: 1.1–2.0 radii off.
 #:
 #: Why a second stage: the gate of the first is in 3-D, and the depth of a fruit is its weak
 #: coordinate. On the development seeds (300–301, default setting) 24 of 227 true pairs failed
@@ -44,7 +52,7 @@ DEFAULT_GATE_M = 0.008
 #: put the whole smooth fruit 14–70 mm off in depth (an occluder's disparity carried over, or a
 #: fruit nearer than the search range), or found no valid disparity on it at all. The image
 #: position of such a fruit is still right, and so is the tag pose (0.3° median error).
-REPROJECTION_TOLERANCE = 1.0
+REPROJECTION_TOLERANCE = 2.0
 #: A detection's depth is trusted when at least this share of its mask pixels has a valid
 #: disparity (:func:`~smallcrop_pipelines.fruitlets.centres.depth_support`); the reprojection
 #: stage re-pairs only detections with less (or no centre). Half: on the development seeds 90 % of

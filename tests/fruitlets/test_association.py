@@ -177,10 +177,17 @@ def test_reprojection_stage_pairs_a_fruit_whose_depth_failed_in_one_capture():
     # no centre at all: paired by where fruit 1 of capture a projects
     missing = CaptureObservation(**{**b.__dict__, "centres_tag_m": np.array([[0, 0, 0], [np.nan] * 3])})
     assert sorted(hungarian_match(a, missing)) == [(0, 0), (1, 1)]
-    # ... but not a fruit outside the silhouette (fruit 1 fell; another one is 8 mm beside it)
-    other = _seen(2, "c", [[0, 0, 0], [0.028, 0, 0]], [1.0, 0.0])
+    # ... but not a fruit beyond two radii (fruit 1, 5 mm in radius, fell; another one hangs
+    # 12 mm beside where it was: 2.4 of its radii)
+    other = _seen(2, "c", [[0, 0, 0], [0.032, 0, 0]], [1.0, 0.0])
     other = CaptureObservation(**{**other.__dict__, "centres_tag_m": np.array([[0, 0, 0], [np.nan] * 3])})
     assert hungarian_match(a, other) == [(0, 0)]
+    # 8 mm (1.6 radii) off is within the budget of one fruit between two days (the tolerance's
+    # derivation: half hidden, seen from elsewhere, swayed) and is paired; with 1 radius it is not
+    near = _seen(2, "c", [[0, 0, 0], [0.028, 0, 0]], [1.0, 0.0])
+    near = CaptureObservation(**{**near.__dict__, "centres_tag_m": np.array([[0, 0, 0], [np.nan] * 3])})
+    assert sorted(hungarian_match(a, near)) == [(0, 0), (1, 1)]
+    assert hungarian_match(a, near, reprojection_tolerance=1.0) == [(0, 0)]
     # without the tag pose or the rig there is no second stage
     no_rig = CaptureObservation(**{**missing.__dict__, "rig": None})
     assert hungarian_match(a, no_rig) == [(0, 0)]
