@@ -20,7 +20,10 @@ captures of one tag on different days is matched by
   fruit left), without its reprojection stage, and with the anchors' 4 mm gate alone,
 * ``gnn+anchors`` / ``gnn+veto`` — the network combined with the Hungarian pairs within the tight
   gate :data:`~smallcrop_pipelines.association.ANCHOR_GATE_M` (the ``gnn`` associator with
-  ``anchors: fill`` / ``anchors: veto``),
+  ``anchors: fill`` / ``anchors: veto``), ``+reprojection`` with the baseline's reprojection stage,
+* ``baseline+gnn`` — the ``gnn`` associator's default: the baseline's pairs first (8 mm gate and its
+  reprojection stage), the network's among the detections left
+  (:data:`~smallcrop_pipelines.association.FILL_GATE_M`),
 
 and scored as in the thesis, over the target-cluster fruitlets: precision and recall of the
 predicted matches, and the matching score — per pair, the share of the target-cluster fruitlets
@@ -52,8 +55,8 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from benchmarks.stereo import machine, write_section  # noqa: E402
-from smallcrop_pipelines.association import ANCHOR_GATE_M  # noqa: E402
-from smallcrop_pipelines.fruitlets.association import REPROJECTION_TOLERANCE  # noqa: E402
+from smallcrop_pipelines.association import ANCHOR_GATE_M, FILL_GATE_M  # noqa: E402
+from smallcrop_pipelines.fruitlets.association import DEFAULT_GATE_M, REPROJECTION_TOLERANCE  # noqa: E402
 
 BEGIN, END = "<!-- association:begin -->", "<!-- association:end -->"
 THRESHOLDS = (0.05, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
@@ -82,6 +85,7 @@ RULES = {
     "anchors: fill": ("all", 0.03, ANCHOR_GATE_M, "fill", None),
     "anchors: veto": ("all", 0.03, ANCHOR_GATE_M, "veto", None),
     "anchors: fill + reprojection": ("all", 0.03, ANCHOR_GATE_M, "fill", REPROJECTION_TOLERANCE),
+    "baseline + gnn": ("all", FILL_GATE_M, DEFAULT_GATE_M, "fill", REPROJECTION_TOLERANCE),
 }
 #: Matcher and rule shown in the tables for the combined variants.
 ROW_NAMES = {
@@ -89,6 +93,7 @@ ROW_NAMES = {
     "anchors: fill": ("gnn+anchors", "all"),
     "anchors: veto": ("gnn+veto", "all"),
     "anchors: fill + reprojection": ("gnn+anchors+reprojection", "all"),
+    "baseline + gnn": ("baseline+gnn", "all"),
 }
 #: The gnn associator's default rule (bold in the tables; the threshold and ablation tables use it).
 DEFAULT_RULE = "all"
@@ -186,9 +191,7 @@ def evaluate_gnn(
     """Metrics per pair rule (:data:`RULES`) and threshold, and the per-pair milliseconds of
     ``match`` with the default rule (fresh features for every pair). ``per_pair[rule]`` (for the
     rules it names) gets each pair's matching score at ``threshold`` (None: no target fruitlet)."""
-    from smallcrop_pipelines.association.inference import select_pairs
     from smallcrop_pipelines.association.train import MatchCounts, pair_counts
-    from smallcrop_pipelines.fruitlets.association import reprojection_match
 
     counts = {rule: {t: MatchCounts() for t in THRESHOLDS} for rule in RULES}
     ms = []
@@ -203,23 +206,23 @@ def evaluate_gnn(
                 best = min(best, (time.perf_counter() - start) * 1000)
             ms.append(best)
         log_p, na, nb = matcher.log_assignment(ca.obs, cb.obs)
-        anchors = {g: matcher.anchors(ca.obs, cb.obs, g) for g in {v[2] for v in RULES.values()}}
+        anchor_cache: dict = {}
         for t in THRESHOLDS:
             for rule, (kept, gate, anchor_gate, mode, tol) in RULES.items():
-                pred = select_pairs(
+                pred = matcher.pairs(
+                    ca.obs,
+                    cb.obs,
                     log_p,
                     na,
                     nb,
-                    ca.obs.centres_tag_m,
-                    cb.obs.centres_tag_m,
                     threshold=t,
                     rule=kept,
                     gate_m=gate,
-                    anchors=anchors[anchor_gate],
+                    anchor_gate_m=anchor_gate,
                     anchor_mode=mode,
+                    reprojection_tolerance=tol,
+                    anchor_cache=anchor_cache,
                 )
-                if tol is not None:
-                    pred += reprojection_match(ca.obs, cb.obs, pred, tolerance=tol)
                 c = pair_counts(pred, ca.fruit_id, ca.target, cb.fruit_id, cb.target)
                 counts[rule][t].add(c)
                 if per_pair is not None and rule in per_pair and t == threshold:
@@ -382,7 +385,7 @@ def run(args, log) -> dict:
 
 
 #: gnn variants compared with the Hungarian baseline pair by pair (the cluster bootstrap).
-COMPARED = ("all", "anchors: fill", "all + reprojection", "anchors: fill + reprojection")
+COMPARED = ("all", "anchors: fill", "all + reprojection", "anchors: fill + reprojection", "baseline + gnn")
 
 
 def bootstrap_difference(
@@ -452,7 +455,11 @@ def format_result(r: dict, threshold: float) -> str:
         "derived from the rig and the crop) are accepted first, the network's mutual best pairs (rule *all*, "
         "30 mm gate) "
         "fill in among the remaining detections (`anchor_mode: fill`); *gnn+veto*: the network's pairs minus "
-        "those that contradict such an anchor (`anchor_mode: veto`).",
+        "those that contradict such an anchor (`anchor_mode: veto`). *+reprojection*: with the Hungarian "
+        "baseline's reprojection stage — after the network's pairs, or with *fill* anchors part of them "
+        "(before the network). *baseline+gnn* (the gnn associator's default): the anchors are the "
+        "baseline as the pipeline runs it (8 mm gate, then its reprojection stage), the network pairs "
+        f"the detections left within {1000 * FILL_GATE_M:g} mm (`FILL_GATE_M`).",
         "",
         f"### At the default match threshold ({threshold})",
         "",
@@ -509,14 +516,14 @@ def format_result(r: dict, threshold: float) -> str:
             )
     lines += [
         "",
-        "### Against the match threshold (thesis Fig. 5.15 left): gnn and gnn+anchors, "
+        "### Against the match threshold (thesis Fig. 5.15 left): gnn, gnn+anchors and baseline+gnn, "
         f"rule *{DEFAULT_RULE}*",
         "",
     ]
     header = "| setting | measure | " + " | ".join(str(t) for t in THRESHOLDS) + " |"
     lines += [header, "|---|---|" + "---|" * len(THRESHOLDS)]
     for setting, e in r["settings"].items():
-        for rule in (DEFAULT_RULE, "anchors: fill"):
+        for rule in (DEFAULT_RULE, "anchors: fill", "baseline + gnn"):
             by_t = e["models"]["gnn"]["thresholds"][rule]
             shown = ROW_NAMES.get(rule, ("gnn", rule))[0]
             for key in ("precision", "recall", "matching_score"):

@@ -8,6 +8,6 @@ disparity:
 segmentation:      # fruitlet detection + masks: classical | maskrcnn (config: {weights_path: ...})
   kind: classical
   config: {}
-association:       # cross-day fruitlet matching: hungarian
-  kind: hungarian
+association:       # cross-day fruitlet matching: gnn (the Hungarian baseline, then the network) | hungarian
+  kind: gnn
   config: {}

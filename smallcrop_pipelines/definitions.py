@@ -44,7 +44,7 @@ DEFAULT_PRESET: dict[str, Any] = {
     "camera": {"kind": "replay"},
     "disparity": {"kind": "sgbm", "config": {}},
     "segmentation": {"kind": "classical", "config": {}},
-    "association": {"kind": "hungarian", "config": {}},
+    "association": {"kind": "gnn", "config": {}},
 }
 CAMERA_KINDS = {"replay": ReplayStereoCamera}
 

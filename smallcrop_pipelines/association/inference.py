@@ -15,7 +15,9 @@ implementation) run with a tight gate (:data:`~smallcrop_pipelines.association.A
 derived there) gives pairs whose two centres are so close that they can only be one fruit; with
 ``anchor_mode`` ``"fill"`` (:data:`ANCHOR_MODES`) these are accepted first and the network's mutual
 best pairs are searched among the remaining detections only; with ``"veto"`` the network's pairs
-are kept unless they contradict an anchor (no anchor is added).
+are kept unless they contradict an anchor (no anchor is added). The ``gnn`` associator's default
+(``baseline+gnn``) gives the anchors the baseline's own gate and its reprojection stage, so the
+network decides only what the baseline leaves (:meth:`GNNMatcher.pairs` has the order of the stages).
 
 :func:`matcher_for` caches one matcher per (weights file, checksum, device) in the process.
 """
@@ -215,57 +217,136 @@ class GNNMatcher:
         (:data:`PAIR_RULES`), whose tag-frame centres, where both are known, are at most ``gate_m``
         apart; with ``anchor_gate_m > 0`` combined with the Hungarian pairs within that gate as
         ``anchor_mode`` says (:func:`select_pairs`); with a ``reprojection_tolerance`` the
-        detections left are then paired by reprojection (None: not). Arguments left out: the
-        matcher's settings.
+        Hungarian baseline's reprojection stage pairs more (:meth:`pairs` says when). Arguments
+        left out: the matcher's settings.
         """
         rule = self.rule if rule is None else rule
+        na, nb = self.nodes(previous), self.nodes(current)
+        log_p = None
+        has_fruit = (na.detection >= 0).any() and (nb.detection >= 0).any()
+        if rule == "both":
+            has_fruit = has_fruit and na.in_cluster.any() and nb.in_cluster.any()
+        elif rule == "either":
+            has_fruit = has_fruit and (na.in_cluster.any() or nb.in_cluster.any())
+        cache: dict = {}
+        anchors, _ = self._anchors(
+            previous, current, anchor_gate_m, anchor_mode, reprojection_tolerance, cache
+        )
+        if has_fruit and (anchor_mode or self.anchor_mode) == "fill":
+            # the network only pairs what the anchors leave: nothing to do when they hold every
+            # detection of one of the two captures
+            has_fruit = len(anchors) < min(len(previous.detections), len(current.detections))
+        if has_fruit:
+            log_p, na, nb = self.log_assignment(previous, current)
+        return self.pairs(
+            previous,
+            current,
+            log_p,
+            na,
+            nb,
+            threshold=threshold,
+            rule=rule,
+            gate_m=gate_m,
+            anchor_gate_m=anchor_gate_m,
+            anchor_mode=anchor_mode,
+            reprojection_tolerance=reprojection_tolerance,
+            anchor_cache=cache,
+        )
+
+    def pairs(
+        self,
+        previous: CaptureObservation,
+        current: CaptureObservation,
+        log_p: np.ndarray | None,
+        na: NodeArrays,
+        nb: NodeArrays,
+        *,
+        threshold: float | None = None,
+        rule: str | None = None,
+        gate_m: float | None = None,
+        anchor_gate_m: float | None = None,
+        anchor_mode: str | None = None,
+        reprojection_tolerance: float | None | object = MATCHER_SETTING,
+        anchor_cache: dict | None = None,
+    ) -> list[tuple[int, int]]:
+        """:meth:`match` from a :meth:`log_assignment` already computed (``log_p`` None: the
+        network has nothing to pair; the anchors and the reprojection stage still run).
+
+        The order of the stages: with ``"fill"`` anchors the reprojection stage runs with them,
+        before the network (the anchors are then the Hungarian baseline with the anchor gate, both
+        stages), so the network only decides what geometry could not; without anchors, or with
+        ``"veto"``, it pairs what the network left. ``anchor_cache``: a dict in which the anchors
+        are kept per setting (for callers that try many settings on one pair).
+        """
+        rule = self.rule if rule is None else rule
+        anchor_mode = self.anchor_mode if anchor_mode is None else anchor_mode
+        anchors, tol = self._anchors(
+            previous, current, anchor_gate_m, anchor_mode, reprojection_tolerance, anchor_cache
+        )
+        with_anchors = self._reprojects_with_anchors(anchor_gate_m, anchor_mode, tol)
+        if log_p is None:
+            pairs = list(anchors) if anchor_mode == "fill" else []
+        else:
+            pairs = select_pairs(
+                log_p,
+                na,
+                nb,
+                previous.centres_tag_m,
+                current.centres_tag_m,
+                threshold=self.threshold if threshold is None else float(threshold),
+                rule=rule,
+                gate_m=self.gate_m if gate_m is None else float(gate_m),
+                anchors=anchors,
+                anchor_mode=anchor_mode,
+            )
+        if tol is None or with_anchors:
+            return pairs
+        return pairs + reprojection_match(
+            previous, current, pairs, tolerance=tol, in_cluster_only=rule == "both"
+        )
+
+    def _reprojects_with_anchors(
+        self, anchor_gate_m: float | None, anchor_mode: str, tol: float | None
+    ) -> bool:
+        """Whether the reprojection stage runs with the anchors (``"fill"`` anchors, a tolerance)."""
+        gate = self.anchor_gate_m if anchor_gate_m is None else float(anchor_gate_m)
+        return tol is not None and gate > 0 and anchor_mode == "fill"
+
+    def _anchors(
+        self, previous, current, anchor_gate_m, anchor_mode, reprojection_tolerance, cache: dict | None
+    ) -> tuple[list[tuple[int, int]], float | None]:
+        """The anchors for these settings (from ``cache`` when there) and the resolved
+        reprojection tolerance."""
+        anchor_mode = self.anchor_mode if anchor_mode is None else anchor_mode
+        gate = self.anchor_gate_m if anchor_gate_m is None else float(anchor_gate_m)
         tol = (
             self.reprojection_tolerance
             if reprojection_tolerance is MATCHER_SETTING
             else reprojection_tolerance
         )
-        pairs = self._network_pairs(previous, current, threshold, rule, gate_m, anchor_gate_m, anchor_mode)
-        if tol is None:
-            return pairs
-        return pairs + reprojection_match(
-            previous, current, pairs, tolerance=float(tol), in_cluster_only=rule == "both"
-        )
-
-    def _network_pairs(self, previous, current, threshold, rule: str, gate_m, anchor_gate_m, anchor_mode):
-        anchor_gate_m = self.anchor_gate_m if anchor_gate_m is None else float(anchor_gate_m)
-        anchor_mode = self.anchor_mode if anchor_mode is None else anchor_mode
-        anchors = self.anchors(previous, current, anchor_gate_m)
-        alone = anchors if anchor_mode == "fill" else []  # what is matched without the network
-        na, nb = self.nodes(previous), self.nodes(current)
-        if not ((na.detection >= 0).any() and (nb.detection >= 0).any()):
-            return alone
-        if rule == "both" and not (na.in_cluster.any() and nb.in_cluster.any()):
-            return alone
-        if rule == "either" and not (na.in_cluster.any() or nb.in_cluster.any()):
-            return alone
-        log_p, na, nb = self.log_assignment(previous, current)
-        return select_pairs(
-            log_p,
-            na,
-            nb,
-            previous.centres_tag_m,
-            current.centres_tag_m,
-            threshold=self.threshold if threshold is None else float(threshold),
-            rule=rule,
-            gate_m=self.gate_m if gate_m is None else float(gate_m),
-            anchors=anchors,
-            anchor_mode=anchor_mode,
-        )
+        tol = None if tol is None else float(tol)
+        key = (gate, tol if self._reprojects_with_anchors(gate, anchor_mode, tol) else None)
+        if cache is not None and key in cache:
+            return cache[key], tol
+        anchors = self.anchors(previous, current, *key)
+        if cache is not None:
+            cache[key] = anchors
+        return anchors, tol
 
     @staticmethod
     def anchors(
-        previous: CaptureObservation, current: CaptureObservation, gate_m: float
+        previous: CaptureObservation,
+        current: CaptureObservation,
+        gate_m: float,
+        reprojection_tolerance: float | None = None,
     ) -> list[tuple[int, int]]:
         """The geometric anchors: the Hungarian baseline's 3-D pairs within ``gate_m`` (none when
-        ``<= 0``; without its reprojection stage, which is not tight)."""
+        ``<= 0``), then, with a ``reprojection_tolerance``, its reprojection stage."""
         if gate_m <= 0:
             return []
-        return hungarian_match(previous, current, gate_m=gate_m, reprojection_tolerance=None)
+        return hungarian_match(
+            previous, current, gate_m=gate_m, reprojection_tolerance=reprojection_tolerance
+        )
 
     __call__ = match
 

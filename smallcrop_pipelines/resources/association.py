@@ -9,9 +9,9 @@ asset turns its pairwise matches into tracks with
   then the fruit left paired by reprojection (one's centre inside the other's silhouette).
 * :class:`AttentionalAssociator` (``gnn``): the attentional graph neural network of thesis §5.2.4
   (:mod:`smallcrop_pipelines.association`), with the project's shipped weights by default; by
-  default (``gnn+anchors+reprojection`` in the benchmark) combined with the Hungarian pairs within
-  a tight gate (:data:`~smallcrop_pipelines.association.ANCHOR_GATE_M`), which it accepts first
-  (``anchors: fill``), and the baseline's reprojection stage for what the network leaves.
+  default (``baseline+gnn`` in the benchmark) after the Hungarian baseline: its pairs (8 mm gate,
+  then its reprojection stage) are accepted first (``anchors: fill``) and the network pairs the
+  detections left, within :data:`~smallcrop_pipelines.association.FILL_GATE_M`.
 """
 
 from __future__ import annotations
@@ -22,8 +22,8 @@ from typing import Any, ClassVar, Literal
 import dagster as dg
 from pydantic import Field
 
-from smallcrop_pipelines.association import ANCHOR_GATE_M, DEFAULT_PAIR_RULE
 from smallcrop_pipelines.association import DEFAULT_MATCH_THRESHOLD as DEFAULT_GNN_THRESHOLD
+from smallcrop_pipelines.association import DEFAULT_PAIR_RULE, FILL_GATE_M
 from smallcrop_pipelines.association import DEFAULT_WEIGHTS as DEFAULT_GNN_WEIGHTS
 from smallcrop_pipelines.fruitlets.association import (
     DEFAULT_GATE_M,
@@ -68,7 +68,7 @@ class HungarianAssociator(FruitletAssociator):
         description=(
             "Second stage for the fruit the 3-D gate left unmatched: pair them where one's centre, "
             "projected into the other capture, lies within this many equivalent radii of the other's "
-            "mask centroid (1 = inside its silhouette). For fruit whose stereo depth failed in one "
+            "mask centroid (1 = inside its silhouette; 2, the default, is where a touching neighbour's centre lies). For fruit whose stereo depth failed in one "
             "capture. null: the 3-D stage alone."
         ),
     )
@@ -118,30 +118,39 @@ class AttentionalAssociator(FruitletAssociator):
         ),
     )
     gate_m: float = Field(
-        default=0.03,
+        default=FILL_GATE_M,
         ge=0.0,
-        description="Pairs whose tag-frame centres are farther apart never match (metres; 0: no gate).",
+        description=(
+            "The network's pairs whose tag-frame centres are farther apart never match (metres; 0: no "
+            "gate). The default suits the default anchors; with anchors 'off', 0.03 was the network's own."
+        ),
     )
     anchors: Literal["off", "fill", "veto"] = Field(
         default="fill",
         description=(
             "Geometric anchors: the Hungarian pairs within anchor_gate_m. 'fill' (the default): "
-            "accepted first, the network's mutual best pairs among the remaining detections; 'veto': "
-            "the network's pairs minus those that contradict an anchor; 'off': the network alone."
+            "accepted first, with the reprojection stage's pairs, then the network's mutual best pairs "
+            "among the remaining detections; 'veto': the network's pairs minus those that contradict "
+            "an anchor, then the reprojection stage; 'off': the network alone (then the reprojection "
+            "stage)."
         ),
     )
     anchor_gate_m: float = Field(
-        default=ANCHOR_GATE_M,
+        default=DEFAULT_GATE_M,
         gt=0.0,
-        description="Gate of the anchors (metres, tag frame; the default is derived from the rig and crop).",
+        description=(
+            "Gate of the anchors (metres, tag frame). The default is the Hungarian baseline's: the "
+            "network decides only what the baseline leaves. 0.004 (ANCHOR_GATE_M, derived from the rig "
+            "and crop) gives the network every pair that is not certain."
+        ),
     )
     reprojection_tolerance: float | None = Field(
         default=REPROJECTION_TOLERANCE,
         gt=0.0,
         description=(
-            "The detections the network leaves unmatched are then paired by the Hungarian baseline's "
-            "reprojection stage with this tolerance (equivalent radii; 1 = inside the silhouette). "
-            "null: the network's (and anchors') pairs alone."
+            "The Hungarian baseline's reprojection stage with this tolerance (equivalent radii of the "
+            "mask; see the hungarian associator): with 'fill' anchors part of them (before the network), "
+            "else for what the network leaves. null: the network's (and anchors') pairs alone."
         ),
     )
     device: str = Field(default="auto", description='"auto" (CUDA when available), "cpu", "cuda", ...')

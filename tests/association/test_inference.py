@@ -133,3 +133,55 @@ def test_the_matcher_can_pair_what_the_network_leaves_by_reprojection():
     matcher.reprojection_tolerance = 1.0
     assert matcher.match(previous, current) == [(0, 0), (1, 1)]
     assert matcher.match(previous, current, reprojection_tolerance=None) == [(0, 0)]
+
+
+def test_with_fill_anchors_the_reprojection_stage_runs_before_the_network():
+    from smallcrop_pipelines.association.gnn import AttentionalAssociationNet, GNNConfig
+    from smallcrop_pipelines.association.inference import GNNMatcher
+    from smallcrop_pipelines.fruitlets.association import CaptureObservation
+    from tests.fruitlets.test_association import _seen
+
+    # fruit 1 has no depth in the later capture; a third detection there (10 mm from fruit 1, a
+    # neighbour come into view) is what the network wrongly pairs fruit 1 with
+    previous = _seen(0, "a", [[0, 0, 0], [0.02, 0, 0]], [1.0, 1.0])
+    current = _seen(2, "b", [[0, 0, 0], [0.02, 0, 0], [0.03, 0, 0]], [1.0, 0.0, 1.0])
+    current = CaptureObservation(
+        **{**current.__dict__, "centres_tag_m": np.array([[0, 0, 0], [np.nan] * 3, [0.03, 0, 0]])}
+    )
+    na, nb = nodes([True, True]), nodes([True, True, True])
+    log_p = log_p_of({(1, 1): 0.9, (2, 3): 0.9, (3, 2): 0.9}, 3, 4)
+    matcher = GNNMatcher(
+        AttentionalAssociationNet(GNNConfig(dim=32, heads=4, layers=2)),
+        gate_m=0.015,
+        anchor_gate_m=0.008,
+        reprojection_tolerance=2.0,
+    )
+    matcher.nodes = lambda obs: na if obs is previous else nb
+    matcher.log_assignment = lambda a, b: (log_p, na, nb)
+    # the baseline's two stages first: fruit 0 in 3-D, fruit 1 where its centre projects
+    assert matcher.anchors(previous, current, 0.008, 2.0) == [(0, 0), (1, 1)]
+    assert matcher.match(previous, current) == [(0, 0), (1, 1)]
+    # the network first (no anchors): its wrong pair takes fruit 1, the stage after finds nothing
+    assert matcher.match(previous, current, anchor_gate_m=0.0) == [(0, 0), (1, 2)]
+    # veto anchors are the 3-D pairs alone; the stage runs after the network
+    assert matcher.match(previous, current, anchor_mode="veto") == [(0, 0), (1, 2)]
+
+
+def test_the_network_is_not_run_when_the_anchors_hold_every_detection_of_a_capture():
+    from smallcrop_pipelines.association.gnn import AttentionalAssociationNet, GNNConfig
+    from smallcrop_pipelines.association.inference import GNNMatcher
+
+    previous = _observation([(0, 0, 0), (12, 0, 0)], 18)
+    current = _observation([(1, 0, 0), (12, 5, 0), (30, 0, 0)], 21)  # a third fruit came into view
+    na, nb = nodes([True, True]), nodes([True, True, True])
+    matcher = GNNMatcher(AttentionalAssociationNet(GNNConfig(dim=32, heads=4, layers=2)), anchor_gate_m=0.008)
+    matcher.nodes = lambda obs: na if obs is previous else nb
+
+    def network(a, b):
+        raise AssertionError("the network ran")
+
+    matcher.log_assignment = network
+    assert matcher.match(previous, current) == [(0, 0), (1, 1)]
+    # with tight anchors fruit 1 (5 mm) is left over: the network is asked
+    with pytest.raises(AssertionError, match="the network ran"):
+        matcher.match(previous, current, anchor_gate_m=0.004, gate_m=0.03)

@@ -2,8 +2,8 @@
 
 import pytest
 
-from smallcrop_pipelines.association import ANCHOR_GATE_M
-from smallcrop_pipelines.fruitlets.association import REPROJECTION_TOLERANCE
+from smallcrop_pipelines.association import ANCHOR_GATE_M, FILL_GATE_M
+from smallcrop_pipelines.fruitlets.association import DEFAULT_GATE_M, REPROJECTION_TOLERANCE
 from smallcrop_pipelines.resources.association import ASSOCIATION_BACKENDS, AttentionalAssociator
 
 
@@ -29,22 +29,30 @@ def recording(monkeypatch):
 
 
 @pytest.mark.parametrize(
-    "config,gate,mode,tolerance",
+    "config,gate,mode,tolerance,fill_gate",
     [
-        ({}, ANCHOR_GATE_M, "fill", REPROJECTION_TOLERANCE),  # the defaults: gnn+anchors+reprojection
-        ({"anchors": "off", "reprojection_tolerance": None}, 0.0, "fill", None),  # the network alone
-        ({"anchors": "veto", "anchor_gate_m": 0.003}, 0.003, "veto", REPROJECTION_TOLERANCE),
+        # the defaults: the baseline (its gate, its reprojection stage), then the network
+        ({}, DEFAULT_GATE_M, "fill", REPROJECTION_TOLERANCE, FILL_GATE_M),
+        # the network alone
+        ({"anchors": "off", "reprojection_tolerance": None, "gate_m": 0.03}, 0.0, "fill", None, 0.03),
+        (
+            {"anchors": "veto", "anchor_gate_m": ANCHOR_GATE_M},
+            ANCHOR_GATE_M,
+            "veto",
+            REPROJECTION_TOLERANCE,
+            FILL_GATE_M,
+        ),
     ],
 )
 def test_the_gnn_associator_passes_its_anchor_and_reprojection_settings(
-    recording, config, gate, mode, tolerance
+    recording, config, gate, mode, tolerance, fill_gate
 ):
     assoc = ASSOCIATION_BACKENDS["gnn"](**config)
     assert isinstance(assoc, AttentionalAssociator)
     assoc.match(None, None)
     call = recording.calls[-1]
     assert call["anchor_gate_m"] == gate and call["anchor_mode"] == mode
-    assert call["reprojection_tolerance"] == tolerance
+    assert call["reprojection_tolerance"] == tolerance and call["gate_m"] == fill_gate
     info = assoc.describe()
     assert info["anchors"] == config.get("anchors", "fill")
     assert ("anchor_gate_m" in info) == (info["anchors"] != "off")
