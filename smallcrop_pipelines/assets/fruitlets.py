@@ -17,6 +17,7 @@ row in ``fruitlet_sizes`` with ``diameter_mm`` NULL and the reason in ``outcome`
 """
 
 import datetime as dt
+from collections.abc import Iterator
 from pathlib import Path
 
 import cv2
@@ -303,45 +304,55 @@ _SIZE_COLUMNS = (
 )
 
 
-def _observations(
+def _observations_by_tag(
     sizes: pd.DataFrame, arrays: ArrayStoreResource, with_pixels: bool
-) -> dict[int, list[CaptureObservation]]:
-    by_tag: dict[int, list[CaptureObservation]] = {}
-    for capture_key, rows in sizes.groupby("capture_key", sort=True):
-        rows = rows.sort_values("detection_id")
-        tag_id = int(rows["tag_id"].iloc[0])
-        packed = arrays.read("fruitlet_masks", capture_key)
-        detections = unpack(packed)
-        if len(detections) != len(rows):
-            raise ValueError(
-                f"capture {capture_key}: fruitlet_sizes has {len(rows)} rows, fruitlet_masks "
-                f"{len(detections)} detections; re-run the capture"
-            )
-        # the rig always (the Hungarian baseline projects centres with it; attrs only, cheap)
-        extra: dict = {"rig": _rig_of(arrays, capture_key)[0]}
-        if with_pixels:
-            tags = _tags_from_arrays(arrays.read("cluster_tags", capture_key))
-            extra |= {
-                "image": arrays.read_array("rectified_frames", capture_key, "left"),
-                "disparity": arrays.read_array("disparities", capture_key, "disparity_px"),
-                "tag": next((t for t in tags if t.tag_id == tag_id), None),
-            }
-        T = packed["T_camera_tag"]
-        obs = CaptureObservation(
-            day=pd.Timestamp(rows["day"].iloc[0]).date(),
-            capture=str(rows["capture"].iloc[0]),
-            tag_id=tag_id,
-            detections=detections,
-            centres_tag_m=rows[["x_tag_m", "y_tag_m", "z_tag_m"]].to_numpy(dtype=np.float64),
-            T_camera_tag=T if np.all(np.isfinite(T)) else None,
-            # tables or rows written before the column existed: unknown (trusted)
-            depth_support=(
-                rows["depth_support"].to_numpy(dtype=np.float64) if "depth_support" in rows else None
-            ),
-            **extra,
+) -> Iterator[tuple[int, list[CaptureObservation]]]:
+    """Per cluster tag (ascending), the observations of its captures. Read one tag at a time: with
+    pixels (image and disparity, ~11 MB a capture at 1440×1080) a season's worth would not fit in
+    memory, one cluster's few captures do."""
+    for tag_id, tag_rows in sizes.groupby("tag_id", sort=True):
+        yield (
+            int(tag_id),
+            [
+                _observation(rows, arrays, with_pixels)
+                for _, rows in tag_rows.groupby("capture_key", sort=True)
+            ],
         )
-        by_tag.setdefault(tag_id, []).append(obs)
-    return by_tag
+
+
+def _observation(rows: pd.DataFrame, arrays: ArrayStoreResource, with_pixels: bool) -> CaptureObservation:
+    """One capture's observation from its ``fruitlet_sizes`` rows and stored arrays."""
+    capture_key = str(rows["capture_key"].iloc[0])
+    rows = rows.sort_values("detection_id")
+    tag_id = int(rows["tag_id"].iloc[0])
+    packed = arrays.read("fruitlet_masks", capture_key)
+    detections = unpack(packed)
+    if len(detections) != len(rows):
+        raise ValueError(
+            f"capture {capture_key}: fruitlet_sizes has {len(rows)} rows, fruitlet_masks "
+            f"{len(detections)} detections; re-run the capture"
+        )
+    # the rig always (the Hungarian baseline projects centres with it; attrs only, cheap)
+    extra: dict = {"rig": _rig_of(arrays, capture_key)[0]}
+    if with_pixels:
+        tags = _tags_from_arrays(arrays.read("cluster_tags", capture_key))
+        extra |= {
+            "image": arrays.read_array("rectified_frames", capture_key, "left"),
+            "disparity": arrays.read_array("disparities", capture_key, "disparity_px"),
+            "tag": next((t for t in tags if t.tag_id == tag_id), None),
+        }
+    T = packed["T_camera_tag"]
+    return CaptureObservation(
+        day=pd.Timestamp(rows["day"].iloc[0]).date(),
+        capture=str(rows["capture"].iloc[0]),
+        tag_id=tag_id,
+        detections=detections,
+        centres_tag_m=rows[["x_tag_m", "y_tag_m", "z_tag_m"]].to_numpy(dtype=np.float64),
+        T_camera_tag=T if np.all(np.isfinite(T)) else None,
+        # tables or rows written before the column existed: unknown (trusted)
+        depth_support=(rows["depth_support"].to_numpy(dtype=np.float64) if "depth_support" in rows else None),
+        **extra,
+    )
 
 
 @dg.asset(group_name=GROUP, code_version="2", deps=[fruitlet_sizes], pool="duckdb_writer", kinds={"duckdb"})
@@ -367,9 +378,7 @@ def fruitlet_tracks(
     timings: dict[str, float] = {}
     if len(sizes):
         with timed(timings, "associate_s"):
-            for tag_id, observations in sorted(
-                _observations(sizes, arrays, association.needs_pixels).items()
-            ):
+            for tag_id, observations in _observations_by_tag(sizes, arrays, association.needs_pixels):
                 tracks = build_tracks(observations, association.match)
                 for (day, capture, det), track in tracks.items():
                     rows.append(
