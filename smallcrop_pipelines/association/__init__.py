@@ -44,10 +44,11 @@ ANCHOR_GATE_M = 0.004
 #: runs it — its 8 mm gate, then its reprojection stage for fruit whose depth failed — and the
 #: network's mutual best pairs fill in among the detections left, within this gate. What the
 #: baseline leaves is a fruit that is gone, one whose partner's depth is off by more than 8 mm
-#: with a trusted disparity, or one that moved; past 15 mm (two fruit diameters) the network's
-#: pairs were more often wrong than right there. Chosen on the development seeds (300–309 at the
-#: default setting and 302–309 hard, truth masks with a detector's faults; 300–301 and 304–309
-#: with the classical segmenter's detections; shipped weights, threshold 0.2), matching score
+#: with a trusted disparity, or one that moved. A narrower gate cost the hard setting (fruit that
+#: swayed far) for a little elsewhere; a wider one let in more wrong pairs in all three (15 mm is
+#: about two fruitlet diameters). Chosen on the development seeds (300–309 at the default
+#: setting and 302–309 hard, truth masks with a detector's faults; 300–301 and 304–309 with the
+#: classical segmenter's detections; shipped weights, threshold 0.2), matching score
 #: default / hard / classical: gate 10 mm 99.2 / 93.1 / 98.5 %, **15 mm 98.8 / 95.2 / 98.2 %**,
 #: 30 mm 98.6 / 94.5 / 97.3 %; the combination before (4 mm anchors, the network, then the
 #: reprojection stage, 30 mm) 98.4 / 91.7 / 97.0 %; the Hungarian baseline 98.8 / 85.2 / 98.9 %.

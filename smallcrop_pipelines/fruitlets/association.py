@@ -40,11 +40,13 @@ DEFAULT_GATE_M = 0.008
 #: is the visible surface's (~0.7 r in front of the centre, so from another viewpoint it shifts
 #: sideways by up to that), and growth, sway and the tag pose add ~1–3 mm (``ANCHOR_GATE_M``),
 #: 0.3–1 r for a 3–5 mm radius. On the development seeds (truth detector with its faults; 304–309
-#: and 310–313 default, 304–309 and 302–303 hard) the target fruit right went 96.6 / 93.7 / 77.1
-#: / 77.9 % with 1.0 radii (the first version: "inside the silhouette"), 98.2 / 94.9 / 79.6 /
-#: 78.5 % with 2.0, 98.6 / 95.9 / 80.4 / 82.9 % with 3.0 but with more pairs of a fruit that was
-#: gone (5 against 2 in the hard setting); the true pairs the first version missed were mostly
-#: 1.1–2.0 radii off.
+#: and 310–313 default, 304–309 and 302–303 hard — the last two sets with the SGBM band before
+#: 2026-12-18; a scratch re-implementation of both stages) the target fruit right went 96.6 /
+#: 93.7 / 77.1 / 77.9 % with 1.0 radii (the first version: "inside the silhouette"), 98.2 / 94.9 /
+#: 79.6 / 78.5 % with 2.0, 98.6 / 95.9 / 80.4 / 82.9 % with 3.0 but with more pairs of a fruit that
+#: was gone (5 against 2 on 302–303); the true pairs the first version missed were mostly 1.1–2.0
+#: radii off. The association benchmark's development sets (300–303, this code): 96.9 / 86.3 /
+#: 100.0 % → 98.7 / 86.4 / 100.0 % (default / hard / classical detections).
 #:
 #: Why a second stage: the gate of the first is in 3-D, and the depth of a fruit is its weak
 #: coordinate. On the development seeds (300–301, default setting) 24 of 227 true pairs failed

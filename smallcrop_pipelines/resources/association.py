@@ -6,7 +6,8 @@ asset turns its pairwise matches into tracks with
 :func:`~smallcrop_pipelines.fruitlets.association.build_tracks`.
 
 * :class:`HungarianAssociator`: minimum-distance matching of tag-relative 3-D centres with a gate,
-  then the fruit left paired by reprojection (one's centre inside the other's silhouette).
+  then the fruit left paired by reprojection (one's centre within two radii of the other's
+  silhouette centre).
 * :class:`AttentionalAssociator` (``gnn``): the attentional graph neural network of thesis §5.2.4
   (:mod:`smallcrop_pipelines.association`), with the project's shipped weights by default; by
   default (``baseline+gnn`` in the benchmark) after the Hungarian baseline: its pairs (8 mm gate,
@@ -68,8 +69,9 @@ class HungarianAssociator(FruitletAssociator):
         description=(
             "Second stage for the fruit the 3-D gate left unmatched: pair them where one's centre, "
             "projected into the other capture, lies within this many equivalent radii of the other's "
-            "mask centroid (1 = inside its silhouette; 2, the default, is where a touching neighbour's centre lies). For fruit whose stereo depth failed in one "
-            "capture. null: the 3-D stage alone."
+            "mask centroid (1 = inside its silhouette; 2, the default, is where a touching "
+            "neighbour's centre lies). For fruit whose stereo depth failed in one capture. null: the "
+            "3-D stage alone."
         ),
     )
 

@@ -110,3 +110,30 @@ def test_tracks_link_days_and_a_rerun_changes_nothing(season):
     assert summary.succeeded == []  # nothing new; the broken capture fails again, alone
     assert [r for r, _ in summary.failed] == [f"fruitlets/{DAYS[1]}/broken"]
     assert {t: len(store.read(t)) for t in before} == before
+
+
+def test_fruitlet_tracks_reads_one_cluster_tag_at_a_time(monkeypatch):
+    import pandas as pd
+
+    import smallcrop_pipelines.assets.fruitlets as module
+
+    built: list[str] = []
+    monkeypatch.setattr(
+        module,
+        "_observation",
+        lambda rows, arrays, with_pixels: (
+            built.append(rows["capture_key"].iloc[0]) or rows["capture_key"].iloc[0]
+        ),
+    )
+    sizes = pd.DataFrame(
+        {
+            "capture_key": ["d2/b", "d1/b", "d1/a", "d2/a", "d1/a"],
+            "tag_id": [7, 7, 3, 3, 3],
+            "detection_id": [0, 0, 0, 0, 1],
+        }
+    )
+    by_tag = module._observations_by_tag(sizes, None, True)
+    assert next(by_tag) == (3, ["d1/a", "d2/a"])  # tag 3's captures, in capture order
+    assert built == ["d1/a", "d2/a"]  # tag 7's not read yet: one cluster's pixels in memory
+    assert next(by_tag) == (7, ["d1/b", "d2/b"])
+    assert next(by_tag, None) is None
