@@ -87,6 +87,19 @@ RULES = {
     "anchors: fill + reprojection": ("all", 0.03, ANCHOR_GATE_M, "fill", REPROJECTION_TOLERANCE),
     "baseline + gnn": ("all", FILL_GATE_M, DEFAULT_GATE_M, "fill", REPROJECTION_TOLERANCE),
 }
+#: What is timed per pair: the network alone (the matcher's own settings) and the gnn
+#: associator's default combination (which skips the network where the baseline pairs every
+#: detection of one capture).
+TIMED = {
+    "network": {},
+    "baseline + gnn": dict(
+        zip(
+            ("rule", "gate_m", "anchor_gate_m", "anchor_mode", "reprojection_tolerance"),
+            RULES["baseline + gnn"],
+            strict=True,
+        )
+    ),
+}
 #: Matcher and rule shown in the tables for the combined variants.
 ROW_NAMES = {
     "all + reprojection": ("gnn+reprojection", "all"),
@@ -187,24 +200,26 @@ def evaluate_gnn(
     per_pair: dict[str, list] | None = None,
     threshold: float | None = None,
     timed: bool = True,
-) -> tuple[dict[str, dict[float, dict[str, float]]], list[float]]:
+) -> tuple[dict[str, dict[float, dict[str, float]]], dict[str, list[float]]]:
     """Metrics per pair rule (:data:`RULES`) and threshold, and the per-pair milliseconds of
-    ``match`` with the default rule (fresh features for every pair). ``per_pair[rule]`` (for the
-    rules it names) gets each pair's matching score at ``threshold`` (None: no target fruitlet)."""
+    ``match`` (fresh features for every pair) for each of :data:`TIMED`: the network alone with
+    the matcher's own settings, and the gnn associator's default combination. ``per_pair[rule]``
+    (for the rules it names) gets each pair's matching score at ``threshold`` (None: no target
+    fruitlet)."""
     from smallcrop_pipelines.association.train import MatchCounts, pair_counts
 
     counts = {rule: {t: MatchCounts() for t in THRESHOLDS} for rule in RULES}
-    ms = []
+    ms: dict[str, list[float]] = {name: [] for name in TIMED}
     for a, b in pairs:
         ca, cb = caps[a], caps[b]
-        if timed:
+        for name, settings in TIMED.items() if timed else ():
             best = float("inf")
             for _ in range(3):  # best of 3: the machine is shared
                 matcher._nodes.clear()
                 start = time.perf_counter()
-                matcher.match(ca.obs, cb.obs)
+                matcher.match(ca.obs, cb.obs, **settings)
                 best = min(best, (time.perf_counter() - start) * 1000)
-            ms.append(best)
+            ms[name].append(best)
         log_p, na, nb = matcher.log_assignment(ca.obs, cb.obs)
         anchor_cache: dict = {}
         for t in THRESHOLDS:
@@ -359,18 +374,24 @@ def run(args, log) -> dict:
         for name, matcher in matchers.items():
             matcher.threads = 1
             # the ablations' timings would be the shipped network's: not measured again
-            metrics, ms1 = evaluate_gnn(
+            metrics, ms = evaluate_gnn(
                 matcher, caps, pairs, per_pair if name == "gnn" else None, args.threshold, timed=name == "gnn"
             )
+            ms1 = ms["network"]
             entry["models"][name] = {
                 "thresholds": metrics,
                 "ms_median_1thread": statistics.median(ms1) if ms1 else None,
             }
             if name == "gnn":
+                both = ms["baseline + gnn"]
+                entry["models"][name]["ms_baseline_gnn_1thread"] = {
+                    "median": statistics.median(both),
+                    "p90": sorted(both)[int(0.9 * (len(both) - 1))],
+                }
                 matcher.threads = None  # torch's default
                 _, ms2 = evaluate_gnn(matcher, caps, pairs)
                 matcher.threads = 1
-                entry["models"][name]["ms_median_default_threads"] = statistics.median(ms2)
+                entry["models"][name]["ms_median_default_threads"] = statistics.median(ms2["network"])
                 entry["models"][name]["ms_p90_1thread"] = sorted(ms1)[int(0.9 * (len(ms1) - 1))]
             log(f"{setting}, {detector}: {name} done")
         entry["against_hungarian"] = {
@@ -475,13 +496,17 @@ def format_result(r: dict, threshold: float) -> str:
             timing += f", {g['ms_median_default_threads']:.1f} ({r['default_threads']} threads)"
         else:
             timing += "; torch's default was 1 thread (one core allowed)"
+        both = g.get("ms_baseline_gnn_1thread")
+        row_timing = {DEFAULT_RULE: timing}
+        if both:
+            row_timing["baseline + gnn"] = f"{both['median']:.1f} (1 thread; p90 {both['p90']:.1f})"
         for rule in RULES:
             m = g["thresholds"][rule][threshold]
             ms_text = _pct(m["matching_score"])
             name, shown = ROW_NAMES.get(rule, ("gnn", rule))
             lines.append(
                 head + f"| {name} | {shown} | {_pct(m['precision'])} | {_pct(m['recall'])} | "
-                f"{'**' + ms_text + '**' if rule == DEFAULT_RULE else ms_text} | {timing if rule == DEFAULT_RULE else ''} |"
+                f"{'**' + ms_text + '**' if rule == DEFAULT_RULE else ms_text} | {row_timing.get(rule, '')} |"
             )
         for rule in e["hungarian"]:
             if rule == "ms_median":

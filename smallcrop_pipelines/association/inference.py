@@ -221,13 +221,16 @@ class GNNMatcher:
         left out: the matcher's settings.
         """
         rule = self.rule if rule is None else rule
-        na, nb = self.nodes(previous), self.nodes(current)
-        log_p = None
-        has_fruit = (na.detection >= 0).any() and (nb.detection >= 0).any()
+        # the fruitlet nodes are the detections: decide from them whether the network (and the
+        # features, most of its cost) is needed at all
+        ina = [bool(d.in_cluster) for d in previous.detections]
+        inb = [bool(d.in_cluster) for d in current.detections]
+        has_fruit = bool(ina) and bool(inb)
         if rule == "both":
-            has_fruit = has_fruit and na.in_cluster.any() and nb.in_cluster.any()
+            has_fruit = has_fruit and any(ina) and any(inb)
         elif rule == "either":
-            has_fruit = has_fruit and (na.in_cluster.any() or nb.in_cluster.any())
+            has_fruit = has_fruit and (any(ina) or any(inb))
+        log_p, na, nb = None, None, None
         cache: dict = {}
         anchors, _ = self._anchors(
             previous, current, anchor_gate_m, anchor_mode, reprojection_tolerance, cache
@@ -258,8 +261,8 @@ class GNNMatcher:
         previous: CaptureObservation,
         current: CaptureObservation,
         log_p: np.ndarray | None,
-        na: NodeArrays,
-        nb: NodeArrays,
+        na: NodeArrays | None,
+        nb: NodeArrays | None,
         *,
         threshold: float | None = None,
         rule: str | None = None,
@@ -270,7 +273,8 @@ class GNNMatcher:
         anchor_cache: dict | None = None,
     ) -> list[tuple[int, int]]:
         """:meth:`match` from a :meth:`log_assignment` already computed (``log_p`` None: the
-        network has nothing to pair; the anchors and the reprojection stage still run).
+        network has nothing to pair, ``na`` and ``nb`` are then not needed; the anchors and the
+        reprojection stage still run).
 
         The order of the stages: with ``"fill"`` anchors the reprojection stage runs with them,
         before the network (the anchors are then the Hungarian baseline with the anchor gate, both
