@@ -224,20 +224,15 @@ def evaluate_gnn(
         anchor_cache: dict = {}
         for t in THRESHOLDS:
             for rule, (kept, gate, anchor_gate, mode, tol) in RULES.items():
-                pred = matcher.pairs(
-                    ca.obs,
-                    cb.obs,
-                    log_p,
-                    na,
-                    nb,
+                settings = matcher.settings(
                     threshold=t,
                     rule=kept,
                     gate_m=gate,
                     anchor_gate_m=anchor_gate,
                     anchor_mode=mode,
                     reprojection_tolerance=tol,
-                    anchor_cache=anchor_cache,
                 )
+                pred = matcher.pairs(ca.obs, cb.obs, log_p, na, nb, settings, anchor_cache=anchor_cache)
                 c = pair_counts(pred, ca.fruit_id, ca.target, cb.fruit_id, cb.target)
                 counts[rule][t].add(c)
                 if per_pair is not None and rule in per_pair and t == threshold:

@@ -27,6 +27,7 @@ from __future__ import annotations
 import threading
 import weakref
 from collections.abc import Sequence
+from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 
@@ -109,9 +110,30 @@ def select_pairs(
     return out
 
 
-#: Default of :meth:`GNNMatcher.match`'s ``reprojection_tolerance``: the matcher's own setting
+#: Default of :meth:`GNNMatcher.settings`'s ``reprojection_tolerance``: the matcher's own setting
 #: (None there means "no reprojection stage").
 MATCHER_SETTING = object()
+
+
+@dataclass(frozen=True)
+class MatchSettings:
+    """How :meth:`GNNMatcher.pairs` turns ``log P̄`` into pairs (:meth:`GNNMatcher.settings` fills
+    what a call leaves out from the matcher's own settings)."""
+
+    threshold: float
+    rule: str
+    gate_m: float
+    anchor_gate_m: float
+    anchor_mode: str
+    reprojection_tolerance: float | None
+
+    @property
+    def reprojects_with_anchors(self) -> bool:
+        """The reprojection stage runs with the anchors (``"fill"`` anchors and a tolerance),
+        before the network; otherwise after the network's pairs."""
+        return (
+            self.reprojection_tolerance is not None and self.anchor_gate_m > 0 and self.anchor_mode == "fill"
+        )
 
 
 class GNNMatcher:
@@ -199,10 +221,8 @@ class GNNMatcher:
         out[:m, :n], out[:m, n], out[m, :n], out[m, n] = lp[:m, :n], lp[:m, -1], lp[-1, :n], lp[-1, -1]
         return out, na, nb
 
-    def match(
+    def settings(
         self,
-        previous: CaptureObservation,
-        current: CaptureObservation,
         *,
         threshold: float | None = None,
         rule: str | None = None,
@@ -210,6 +230,24 @@ class GNNMatcher:
         anchor_gate_m: float | None = None,
         anchor_mode: str | None = None,
         reprojection_tolerance: float | None | object = MATCHER_SETTING,
+    ) -> MatchSettings:
+        """The settings of one call: those given, the matcher's own for the rest."""
+        tol = (
+            self.reprojection_tolerance
+            if reprojection_tolerance is MATCHER_SETTING
+            else reprojection_tolerance
+        )
+        return MatchSettings(
+            threshold=self.threshold if threshold is None else float(threshold),
+            rule=self.rule if rule is None else rule,
+            gate_m=self.gate_m if gate_m is None else float(gate_m),
+            anchor_gate_m=self.anchor_gate_m if anchor_gate_m is None else float(anchor_gate_m),
+            anchor_mode=self.anchor_mode if anchor_mode is None else anchor_mode,
+            reprojection_tolerance=None if tol is None else float(tol),
+        )
+
+    def match(
+        self, previous: CaptureObservation, current: CaptureObservation, **overrides
     ) -> list[tuple[int, int]]:
         """Pairs (detection id in ``previous``, detection id in ``current``).
 
@@ -217,44 +255,27 @@ class GNNMatcher:
         (:data:`PAIR_RULES`), whose tag-frame centres, where both are known, are at most ``gate_m``
         apart; with ``anchor_gate_m > 0`` combined with the Hungarian pairs within that gate as
         ``anchor_mode`` says (:func:`select_pairs`); with a ``reprojection_tolerance`` the
-        Hungarian baseline's reprojection stage pairs more (:meth:`pairs` says when). Arguments
-        left out: the matcher's settings.
+        Hungarian baseline's reprojection stage pairs more (:meth:`pairs` says when).
+        ``overrides``: keywords of :meth:`settings` (left out: the matcher's settings).
         """
-        rule = self.rule if rule is None else rule
+        settings = self.settings(**overrides)
         # the fruitlet nodes are the detections: decide from them whether the network (and the
         # features, most of its cost) is needed at all
         ina = [bool(d.in_cluster) for d in previous.detections]
         inb = [bool(d.in_cluster) for d in current.detections]
         has_fruit = bool(ina) and bool(inb)
-        if rule == "both":
+        if settings.rule == "both":
             has_fruit = has_fruit and any(ina) and any(inb)
-        elif rule == "either":
+        elif settings.rule == "either":
             has_fruit = has_fruit and (any(ina) or any(inb))
-        log_p, na, nb = None, None, None
         cache: dict = {}
-        anchors, _ = self._anchors(
-            previous, current, anchor_gate_m, anchor_mode, reprojection_tolerance, cache
-        )
-        if has_fruit and (anchor_mode or self.anchor_mode) == "fill":
+        if has_fruit and settings.anchor_mode == "fill":
             # the network only pairs what the anchors leave: nothing to do when they hold every
             # detection of one of the two captures
-            has_fruit = len(anchors) < min(len(previous.detections), len(current.detections))
-        if has_fruit:
-            log_p, na, nb = self.log_assignment(previous, current)
-        return self.pairs(
-            previous,
-            current,
-            log_p,
-            na,
-            nb,
-            threshold=threshold,
-            rule=rule,
-            gate_m=gate_m,
-            anchor_gate_m=anchor_gate_m,
-            anchor_mode=anchor_mode,
-            reprojection_tolerance=reprojection_tolerance,
-            anchor_cache=cache,
-        )
+            anchors = self._anchors(previous, current, settings, cache)
+            has_fruit = len(anchors) < min(len(ina), len(inb))
+        log_p, na, nb = self.log_assignment(previous, current) if has_fruit else (None, None, None)
+        return self.pairs(previous, current, log_p, na, nb, settings, anchor_cache=cache)
 
     def pairs(
         self,
@@ -263,13 +284,8 @@ class GNNMatcher:
         log_p: np.ndarray | None,
         na: NodeArrays | None,
         nb: NodeArrays | None,
+        settings: MatchSettings,
         *,
-        threshold: float | None = None,
-        rule: str | None = None,
-        gate_m: float | None = None,
-        anchor_gate_m: float | None = None,
-        anchor_mode: str | None = None,
-        reprojection_tolerance: float | None | object = MATCHER_SETTING,
         anchor_cache: dict | None = None,
     ) -> list[tuple[int, int]]:
         """:meth:`match` from a :meth:`log_assignment` already computed (``log_p`` None: the
@@ -279,17 +295,14 @@ class GNNMatcher:
         The order of the stages: with ``"fill"`` anchors the reprojection stage runs with them,
         before the network (the anchors are then the Hungarian baseline with the anchor gate, both
         stages), so the network only decides what geometry could not; without anchors, or with
-        ``"veto"``, it pairs what the network left. ``anchor_cache``: a dict in which the anchors
-        are kept per setting (for callers that try many settings on one pair).
+        ``"veto"``, it pairs what the network left (:attr:`MatchSettings.reprojects_with_anchors`).
+        ``anchor_cache``: a dict in which the anchors are kept per setting (for callers that try
+        many settings on one pair).
         """
-        rule = self.rule if rule is None else rule
-        anchor_mode = self.anchor_mode if anchor_mode is None else anchor_mode
-        anchors, tol = self._anchors(
-            previous, current, anchor_gate_m, anchor_mode, reprojection_tolerance, anchor_cache
-        )
-        with_anchors = self._reprojects_with_anchors(anchor_gate_m, anchor_mode, tol)
+        s = settings
+        anchors = self._anchors(previous, current, s, anchor_cache)
         if log_p is None:
-            pairs = list(anchors) if anchor_mode == "fill" else []
+            pairs = list(anchors) if s.anchor_mode == "fill" else []
         else:
             pairs = select_pairs(
                 log_p,
@@ -297,45 +310,29 @@ class GNNMatcher:
                 nb,
                 previous.centres_tag_m,
                 current.centres_tag_m,
-                threshold=self.threshold if threshold is None else float(threshold),
-                rule=rule,
-                gate_m=self.gate_m if gate_m is None else float(gate_m),
+                threshold=s.threshold,
+                rule=s.rule,
+                gate_m=s.gate_m,
                 anchors=anchors,
-                anchor_mode=anchor_mode,
+                anchor_mode=s.anchor_mode,
             )
-        if tol is None or with_anchors:
+        if s.reprojection_tolerance is None or s.reprojects_with_anchors:
             return pairs
         return pairs + reprojection_match(
-            previous, current, pairs, tolerance=tol, in_cluster_only=rule == "both"
+            previous, current, pairs, tolerance=s.reprojection_tolerance, in_cluster_only=s.rule == "both"
         )
-
-    def _reprojects_with_anchors(
-        self, anchor_gate_m: float | None, anchor_mode: str, tol: float | None
-    ) -> bool:
-        """Whether the reprojection stage runs with the anchors (``"fill"`` anchors, a tolerance)."""
-        gate = self.anchor_gate_m if anchor_gate_m is None else float(anchor_gate_m)
-        return tol is not None and gate > 0 and anchor_mode == "fill"
 
     def _anchors(
-        self, previous, current, anchor_gate_m, anchor_mode, reprojection_tolerance, cache: dict | None
-    ) -> tuple[list[tuple[int, int]], float | None]:
-        """The anchors for these settings (from ``cache`` when there) and the resolved
-        reprojection tolerance."""
-        anchor_mode = self.anchor_mode if anchor_mode is None else anchor_mode
-        gate = self.anchor_gate_m if anchor_gate_m is None else float(anchor_gate_m)
-        tol = (
-            self.reprojection_tolerance
-            if reprojection_tolerance is MATCHER_SETTING
-            else reprojection_tolerance
-        )
-        tol = None if tol is None else float(tol)
-        key = (gate, tol if self._reprojects_with_anchors(gate, anchor_mode, tol) else None)
+        self, previous: CaptureObservation, current: CaptureObservation, s: MatchSettings, cache: dict | None
+    ) -> list[tuple[int, int]]:
+        """The anchors of these settings (kept in ``cache`` when one is given)."""
+        key = (s.anchor_gate_m, s.reprojection_tolerance if s.reprojects_with_anchors else None)
         if cache is not None and key in cache:
-            return cache[key], tol
+            return cache[key]
         anchors = self.anchors(previous, current, *key)
         if cache is not None:
             cache[key] = anchors
-        return anchors, tol
+        return anchors
 
     @staticmethod
     def anchors(
