@@ -446,11 +446,7 @@ def report(result, days: list[dt.date], timing: dict[str, float], steps: dict[st
     e2e = timing["pipeline_s"] if wall else timing["runs_s"]
     growth = result.growth
     ap = growth["abscise_diff_points"].abs()
-    # the thesis' pair (Day 4–8): the second capture day to the last, where fruit are >= 6 mm
-    first = days[1] if len(days) >= 3 else days[0]
-    pair = growth[(growth["start_day"] == first) & (growth["end_day"] == days[-1])]
-    pair_ap = float(pair["abscise_diff_points"].abs().iloc[0]) if len(pair) else float("nan")
-    pair_name = f"{labels[first]}–{labels[days[-1]].replace('Day ', '')}"
+    pair_name, pair_ap = thesis_pair_ap(growth, days)
     checks = [
         (
             "detection recall on target fruit ≥ 95 %",
@@ -489,6 +485,88 @@ def report(result, days: list[dt.date], timing: dict[str, float], steps: dict[st
 
 # --------------------------------------------------------------------------------------------
 # Running
+
+
+def thesis_pair_ap(growth, days: list[dt.date]) -> tuple[str, float]:
+    """The thesis' day pair (Day 4–8: the second capture day to the last, where fruit are ≥ 6 mm)
+    and its abscise-percent difference, vision − truth, in points (absolute; NaN: no such row)."""
+    labels = day_labels(days)
+    first = days[1] if len(days) >= 3 else days[0]
+    pair = growth[(growth["start_day"] == first) & (growth["end_day"] == days[-1])]
+    pair_ap = float(pair["abscise_diff_points"].abs().iloc[0]) if len(pair) else float("nan")
+    return f"{labels[first]}–{labels[days[-1]].replace('Day ', '')}", pair_ap
+
+
+def compare_associators(
+    out: Path, truth, days: list[dt.date], baseline_m: float, kinds: list[str], wall_s: float = float("nan")
+) -> str:
+    """``fruitlet_tracks``' work (:func:`~smallcrop_pipelines.assets.fruitlets.season_tracks`: reading
+    the observations and matching, not storing) with each associator on the stored season, side by
+    side in this process, and what each gives (association accuracy, track purity, abscise percent
+    from the growth model on its tracks). Each is run twice, alternating, and its faster run is
+    kept: the first run in a process pays for imports (torch) that the pipeline's own season run
+    has already paid here."""
+    from smallcrop_pipelines.assets.fruitlets import season_tracks
+    from smallcrop_pipelines.definitions import load_preset
+    from smallcrop_pipelines.evaluation.fruitlets import evaluate
+    from smallcrop_pipelines.resources.association import ASSOCIATION_BACKENDS
+    from smallcrop_pipelines.resources.stores import stores_for_out
+
+    stores = stores_for_out(out)
+    tables, arrays = stores["tables"], stores["arrays"]
+    sizes = tables.read("fruitlet_sizes")
+    n_captures = int(sizes.groupby(["day", "capture"]).ngroups) or 1
+    default = (load_preset("local").get("association") or {}).get("kind")
+    seconds: dict[str, list[float]] = defaultdict(list)
+    frames = {}
+    for _ in range(2):
+        for kind in kinds:
+            backend = ASSOCIATION_BACKENDS[kind]()
+            t0 = time.perf_counter()
+            frames[kind] = season_tracks(tables, arrays, backend)
+            seconds[kind].append(time.perf_counter() - t0)
+    rows = []
+    for kind in kinds:
+        result = evaluate(sizes, frames[kind], truth, baseline_m=baseline_m)
+        a = result.association
+        pair_name, pair_ap = thesis_pair_ap(result.growth, days)
+        best = min(seconds[kind])
+        rows.append(
+            [
+                f"{kind} (the default)" if kind == default else kind,
+                f"{best:.2f}",
+                f"{best / n_captures:.3f}",
+                _pct(a["association_accuracy"]),
+                _pct(a["track_purity"]),
+                f"{pair_ap:.2f}",
+                "–"
+                if math.isnan(wall_s) or default not in seconds
+                else f"{(wall_s + best - min(seconds[default])) / n_captures:.3f}",
+            ]
+        )
+    table = md_table(
+        [
+            "associator",
+            "fruitlet_tracks work s (best of 2)",
+            "s per capture",
+            "association accuracy",
+            "track purity",
+            f"abscise diff {pair_name} (points)",
+            "end to end s per capture (estimated)",
+        ],
+        rows,
+    )
+    return (
+        "### Associators side by side (this season, this process)\n\n"
+        + table
+        + "\n\nThe work of `fruitlet_tracks` (observations read from the stores, pairs matched; "
+        "not the table's write) with each associator in turn on the season stored above; abscise "
+        "percent from the growth model on each one's tracks (recomputed, so it can differ by "
+        "rounding from the growth table above for the default). The season run is serial after the "
+        "capture runs: a difference here adds to the end-to-end wall time one for one, so the last "
+        "column is the `run_fruitlets` wall time of this run with the default's work swapped for "
+        "each one's (an estimate: the rest of the run is taken as it was).\n"
+    )
 
 
 def season_days(days: str) -> list[str]:
@@ -555,6 +633,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--write", action="store_true", help="update BENCHMARKS.md")
     parser.add_argument(
         "--evaluate-only", action="store_true", help="evaluate DIR as it is (no simulation or run)"
+    )
+    parser.add_argument(
+        "--associators",
+        default="hungarian,gnn",
+        help="associators to time side by side on the stored season (comma-separated; '' for none)",
     )
     args = parser.parse_args(argv)
     if args.evaluate_only and args.out is None:
@@ -624,6 +707,16 @@ def run(work: Path, args) -> int:
         steps_s=sum(sum(v) for v in steps.values()) if steps else float("nan"),
     )
     text = report(result, sorted(set(truth["day"])), timing, steps)
+    kinds = [k.strip() for k in args.associators.split(",") if k.strip()]
+    if kinds:
+        text += "\n" + compare_associators(
+            out,
+            truth,
+            sorted(set(truth["day"])),
+            load_rig(root / "rig.yaml").baseline_m,
+            kinds,
+            wall_s=timing["pipeline_s"],
+        )
     header = (
         "## Fruitlets (`benchmarks/fruitlets.py`)\n\n"
         f"Machine: {machine()}. Date: {dt.date.today().isoformat()}. {versions()}.\n"

@@ -305,22 +305,25 @@ _SIZE_COLUMNS = (
 
 
 def _observations_by_tag(
-    sizes: pd.DataFrame, arrays: ArrayStoreResource, with_pixels: bool
+    sizes: pd.DataFrame, arrays: ArrayStoreResource, association: FruitletAssociator
 ) -> Iterator[tuple[int, list[CaptureObservation]]]:
-    """Per cluster tag (ascending), the observations of its captures. Read one tag at a time: with
-    pixels (image and disparity, ~11 MB a capture at 1440×1080) a season's worth would not fit in
-    memory, one cluster's few captures do."""
+    """Per cluster tag (ascending), the observations of its captures, with the pixels the
+    associator looks at (only the part :meth:`~FruitletAssociator.pixel_window` names). Read one
+    tag at a time: a season's images and disparities (~11 MB a capture at 1440×1080) would not
+    fit in memory, one cluster's few captures do."""
     for tag_id, tag_rows in sizes.groupby("tag_id", sort=True):
         yield (
             int(tag_id),
             [
-                _observation(rows, arrays, with_pixels)
+                _observation(rows, arrays, association)
                 for _, rows in tag_rows.groupby("capture_key", sort=True)
             ],
         )
 
 
-def _observation(rows: pd.DataFrame, arrays: ArrayStoreResource, with_pixels: bool) -> CaptureObservation:
+def _observation(
+    rows: pd.DataFrame, arrays: ArrayStoreResource, association: FruitletAssociator
+) -> CaptureObservation:
     """One capture's observation from its ``fruitlet_sizes`` rows and stored arrays."""
     capture_key = str(rows["capture_key"].iloc[0])
     rows = rows.sort_values("detection_id")
@@ -333,13 +336,19 @@ def _observation(rows: pd.DataFrame, arrays: ArrayStoreResource, with_pixels: bo
             f"{len(detections)} detections; re-run the capture"
         )
     # the rig always (the Hungarian baseline projects centres with it; attrs only, cheap)
-    extra: dict = {"rig": _rig_of(arrays, capture_key)[0]}
-    if with_pixels:
+    rig = _rig_of(arrays, capture_key)[0]
+    extra: dict = {"rig": rig}
+    if association.needs_pixels:
         tags = _tags_from_arrays(arrays.read("cluster_tags", capture_key))
+        tag = next((t for t in tags if t.tag_id == tag_id), None)
+        window = association.pixel_window(detections, tag, (rig.height, rig.width))
+        x0, y0, x1, y1 = window or (0, 0, rig.width, rig.height)
+        part = ((y0, y1), (x0, x1))
         extra |= {
-            "image": arrays.read_array("rectified_frames", capture_key, "left"),
-            "disparity": arrays.read_array("disparities", capture_key, "disparity_px"),
-            "tag": next((t for t in tags if t.tag_id == tag_id), None),
+            "image": arrays.read_window("rectified_frames", capture_key, "left", part),
+            "disparity": arrays.read_window("disparities", capture_key, "disparity_px", part),
+            "tag": tag,
+            "pixel_offset": (x0, y0),
         }
     T = packed["T_camera_tag"]
     return CaptureObservation(
@@ -353,6 +362,43 @@ def _observation(rows: pd.DataFrame, arrays: ArrayStoreResource, with_pixels: bo
         depth_support=(rows["depth_support"].to_numpy(dtype=np.float64) if "depth_support" in rows else None),
         **extra,
     )
+
+
+def season_tracks(
+    tables: TableStoreResource, arrays: ArrayStoreResource, association: FruitletAssociator
+) -> pd.DataFrame:
+    """The rows of ``fruitlet_tracks`` for every sized detection with a cluster tag (computed, not
+    stored): per tag, :func:`~smallcrop_pipelines.fruitlets.association.build_tracks` with
+    ``association``; column ``in_cluster`` is the track's majority class (ties: in the cluster)."""
+    sizes = (
+        tables.query("SELECT * FROM fruitlet_sizes WHERE tag_id IS NOT NULL")
+        if "fruitlet_sizes" in tables.tables()
+        else pd.DataFrame()
+    )
+    rows = []
+    if len(sizes):
+        for tag_id, observations in _observations_by_tag(sizes, arrays, association):
+            tracks = build_tracks(observations, association.match)
+            for (day, capture, det), track in tracks.items():
+                rows.append(
+                    {
+                        "day": day,
+                        "capture": capture,
+                        "detection_id": det,
+                        "tag_id": tag_id,
+                        "track_id": track,
+                        "source": "vision",
+                    }
+                )
+    frame = pd.DataFrame(rows, columns=["day", "capture", "detection_id", "tag_id", "track_id", "source"])
+    if len(frame):
+        # cluster membership belongs to the fruit: the majority of its detections decides (ties: in)
+        cls = sizes[["day", "capture", "detection_id", "in_cluster"]].copy()
+        cls["day"] = pd.to_datetime(cls["day"]).dt.date
+        frame = frame.merge(cls, on=["day", "capture", "detection_id"], how="left")
+        share = frame.groupby("track_id")["in_cluster"].transform(lambda v: v.astype(float).mean())
+        frame["in_cluster"] = share >= 0.5
+    return frame
 
 
 @dg.asset(group_name=GROUP, code_version="2", deps=[fruitlet_sizes], pool="duckdb_writer", kinds={"duckdb"})
@@ -369,36 +415,9 @@ def fruitlet_tracks(
     new tracks. The whole table is replaced (``source = 'vision'``). Extra column ``in_cluster``:
     the track's cluster membership, the majority class of its detections (ties: in the cluster).
     """
-    sizes = (
-        tables.query("SELECT * FROM fruitlet_sizes WHERE tag_id IS NOT NULL")
-        if "fruitlet_sizes" in tables.tables()
-        else pd.DataFrame()
-    )
-    rows = []
     timings: dict[str, float] = {}
-    if len(sizes):
-        with timed(timings, "associate_s"):
-            for tag_id, observations in _observations_by_tag(sizes, arrays, association.needs_pixels):
-                tracks = build_tracks(observations, association.match)
-                for (day, capture, det), track in tracks.items():
-                    rows.append(
-                        {
-                            "day": day,
-                            "capture": capture,
-                            "detection_id": det,
-                            "tag_id": tag_id,
-                            "track_id": track,
-                            "source": "vision",
-                        }
-                    )
-    frame = pd.DataFrame(rows, columns=["day", "capture", "detection_id", "tag_id", "track_id", "source"])
-    if len(frame):
-        # cluster membership belongs to the fruit: the majority of its detections decides (ties: in)
-        cls = sizes[["day", "capture", "detection_id", "in_cluster"]].copy()
-        cls["day"] = pd.to_datetime(cls["day"]).dt.date
-        frame = frame.merge(cls, on=["day", "capture", "detection_id"], how="left")
-        share = frame.groupby("track_id")["in_cluster"].transform(lambda v: v.astype(float).mean())
-        frame["in_cluster"] = share >= 0.5
+    with timed(timings, "associate_s"):
+        frame = season_tracks(tables, arrays, association)
     if len(frame):
         tables.replace_partition("fruitlet_tracks", frame, key={"source": "vision"})
     else:

@@ -39,6 +39,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from smallcrop_pipelines.association.features import NODE_WINDOW_MARGIN, node_arrays, node_window
 from smallcrop_pipelines.capture.rig import StereoRig
 from smallcrop_pipelines.fruitlets.association import CaptureObservation
 from smallcrop_pipelines.fruitlets.centres import depth_supports, fruit_centres_tag
@@ -643,8 +644,6 @@ class CaptureRecord:
 
     def nodes(self, config: Any, augment: Any = None) -> Any:
         """:func:`~.features.node_arrays` of the record."""
-        from smallcrop_pipelines.association.features import node_arrays
-
         return node_arrays(
             self.image,
             self.disparity,
@@ -663,21 +662,13 @@ class CaptureRecord:
         return (self.day, self.capture)
 
 
-def record_from_labelled(lab: LabelledCapture, season: str, *, margin: float = 2.5) -> CaptureRecord:
-    """Crop a labelled capture around its tag and detections (boxes grown by ``margin``, +16 px)."""
+def record_from_labelled(
+    lab: LabelledCapture, season: str, *, margin: float = NODE_WINDOW_MARGIN
+) -> CaptureRecord:
+    """Crop a labelled capture around its tag and detections (:func:`~.features.node_window`)."""
     obs = lab.obs
     h, w = obs.image.shape[:2]
-    boxes = [d.box_xyxy for d in obs.detections]
-    c = obs.tag.corners_px
-    boxes.append(np.array([c[:, 0].min(), c[:, 1].min(), c[:, 0].max() + 1, c[:, 1].max() + 1]))
-    grown = []
-    for b in boxes:
-        cx, cy = (b[0] + b[2]) / 2, (b[1] + b[3]) / 2
-        hw, hh = (b[2] - b[0]) * margin / 2 + 16, (b[3] - b[1]) * margin / 2 + 16
-        grown.append([cx - hw, cy - hh, cx + hw, cy + hh])
-    g = np.array(grown)
-    x0, y0 = int(max(0, np.floor(g[:, 0].min()))), int(max(0, np.floor(g[:, 1].min())))
-    x1, y1 = int(min(w, np.ceil(g[:, 2].max()))), int(min(h, np.ceil(g[:, 3].max())))
+    x0, y0, x1, y1 = node_window(obs.detections, obs.tag, (h, w), margin=margin)
     labels = np.zeros((y1 - y0, x1 - x0), dtype=np.uint8)
     for k, det in enumerate(obs.detections):
         labels[det.full_mask((h, w))[y0:y1, x0:x1]] = k + 1

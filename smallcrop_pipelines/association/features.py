@@ -32,6 +32,10 @@ from smallcrop_pipelines.fruitlets.tags import TagDetection
 
 #: Images wider than this are reduced to it (area averaging) for the visual crops.
 WORK_WIDTH_PX = 640
+#: :func:`node_window`: every node's box grown this many times about its centre (at least the
+#: visual context), plus this many px.
+NODE_WINDOW_MARGIN = 2.5
+NODE_WINDOW_PAD_PX = 16
 #: Disparity channel: ``(d / d_tag - 1) * DISPARITY_GAIN``.
 DISPARITY_GAIN = 5.0
 #: x, y channels are in units of this many tag sides.
@@ -128,6 +132,32 @@ def _jittered(box: np.ndarray, jitter: np.ndarray | None) -> np.ndarray:
     cy = (box[1] + box[3]) / 2 + jitter[1] * h
     w, h = w * np.exp(jitter[2]), h * np.exp(jitter[3])
     return np.array([cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2])
+
+
+def node_window(
+    detections: Sequence[FruitletDetection],
+    tag: TagDetection | None,
+    shape: tuple[int, int],
+    *,
+    margin: float = NODE_WINDOW_MARGIN,
+    pad_px: int = NODE_WINDOW_PAD_PX,
+) -> tuple[int, int, int, int]:
+    """The part of a capture its nodes' features look at: ``(x0, y0, x1, y1)`` (ends exclusive,
+    inside ``shape`` = (H, W)) covering every detection's and the tag's box grown by ``margin``
+    about its centre plus ``pad_px``. With ``margin`` above the visual context, the features of
+    an image cropped to this window are those of the whole image (the visual crops' 2 px of
+    reduction border included); the whole image when there are no nodes."""
+    h, w = shape
+    boxes = [d.box_xyxy for d in detections] + ([_tag_box(tag)] if tag is not None else [])
+    if not boxes:
+        return 0, 0, w, h
+    b = np.array(boxes, dtype=np.float64)
+    centre = (b[:, :2] + b[:, 2:]) / 2
+    half = (b[:, 2:] - b[:, :2]) * margin / 2 + pad_px
+    lo, hi = (centre - half).min(axis=0), (centre + half).max(axis=0)
+    x0, y0 = int(max(0, np.floor(lo[0]))), int(max(0, np.floor(lo[1])))
+    x1, y1 = int(min(w, np.ceil(hi[0]))), int(min(h, np.ceil(hi[1])))
+    return x0, y0, max(x0, x1), max(y0, y1)
 
 
 def _visual_crop(image: np.ndarray, vbox: np.ndarray, size: int, scale: float) -> np.ndarray:
@@ -327,8 +357,8 @@ def observation_nodes(obs, *, config, augment: Augment | None = None) -> NodeArr
     return node_arrays(
         obs.image,
         obs.disparity,
-        obs.detections,
-        obs.tag,
+        obs.pixel_detections(),
+        obs.pixel_tag(),
         obs.centres_tag_m,
         visual_size=config.visual_size,
         positional_size=config.positional_size,

@@ -388,13 +388,21 @@ def truth_growth(truth: pd.DataFrame) -> pd.DataFrame:
 
 def vision_growth(sizes: pd.DataFrame, tracks: pd.DataFrame) -> pd.DataFrame:
     """``growth_summary`` rows (source ``vision``) from in-cluster sizes joined with tracks, as the
-    ``fruitlet_growth`` asset computes them (used when no vision ``growth_summary`` is given)."""
+    ``fruitlet_growth`` asset computes them (used when no vision ``growth_summary`` is given):
+    cluster membership is the track's (its ``in_cluster`` column) when the tracks carry it, else
+    each detection's own class
+    (:func:`~smallcrop_pipelines.assets.growth.vision_measurements`)."""
     tr = tracks.copy()
     tr["day"] = _days(tr["day"])
     tr["capture"] = _capture_names(tr["capture"])
     tr["detection_id"] = tr["detection_id"].astype("int64")
-    tr = tr.drop(columns=[c for c in tr.columns if c not in TRACK_COLUMNS])  # tag_id: from the sizes
-    j = sizes[sizes["in_cluster"]].merge(tr, on=["day", "capture", "detection_id"], how="inner")
+    track_class = "in_cluster" in tr.columns
+    keep = (*TRACK_COLUMNS, "in_cluster") if track_class else TRACK_COLUMNS
+    tr = tr.drop(columns=[c for c in tr.columns if c not in keep])  # tag_id: from the sizes
+    s = sizes.drop(columns=["in_cluster"]) if track_class else sizes[sizes["in_cluster"]]
+    j = s.merge(tr, on=["day", "capture", "detection_id"], how="inner")
+    if track_class:
+        j = j[j["in_cluster"].astype(bool)]
     j = j[np.isfinite(j["diameter_mm"].to_numpy(float))]
     _require(j, ("tag_id",), "fruitlet_sizes")
     measurements = j[["track_id", "tag_id", "day", "diameter_mm"]]

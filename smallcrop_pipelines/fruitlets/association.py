@@ -84,7 +84,11 @@ class CaptureObservation:
         tag: the tag detection (image corners).
         T_camera_tag: (4, 4) tag pose in the camera, or None when the stereo gave none.
         image, disparity, rig: the rectified left image (H, W, 3) uint8, its disparity (H, W)
-            float32 px and the rig, for associators that look at pixels; may be None.
+            float32 px and the rig, for associators that look at pixels; may be None. The image
+            and disparity may be a crop of the capture (see ``pixel_offset``).
+        pixel_offset: (x, y) capture pixel of ``image[0, 0]`` and ``disparity[0, 0]`` when they
+            are a crop ((0, 0): from the capture's corner). Detections and the tag stay in the
+            capture's pixels; :meth:`pixel_detections` and :meth:`pixel_tag` are in the crop's.
         depth_support: (N,) share of each detection's mask with a valid disparity
             (:func:`~smallcrop_pipelines.fruitlets.centres.depth_support`; NaN: unknown), or None
             (then measured on ``disparity`` when there is one).
@@ -101,6 +105,7 @@ class CaptureObservation:
     disparity: np.ndarray | None = field(default=None, repr=False)
     rig: StereoRig | None = None
     depth_support: np.ndarray | None = None
+    pixel_offset: tuple[int, int] = (0, 0)
 
     def __post_init__(self) -> None:
         if np.shape(self.centres_tag_m) != (len(self.detections), 3):
@@ -112,6 +117,16 @@ class CaptureObservation:
                 f"depth_support must be ({len(self.detections)},) (got {np.shape(self.depth_support)})"
             )
 
+    def pixel_detections(self) -> Sequence[FruitletDetection]:
+        """The detections in the pixels of ``image`` and ``disparity`` (see ``pixel_offset``)."""
+        dx, dy = self.pixel_offset
+        return self.detections if dx == dy == 0 else [d.shifted(-dx, -dy) for d in self.detections]
+
+    def pixel_tag(self) -> TagDetection | None:
+        """The tag in the pixels of ``image`` and ``disparity`` (see ``pixel_offset``)."""
+        dx, dy = self.pixel_offset
+        return self.tag if self.tag is None or dx == dy == 0 else self.tag.shifted(-dx, -dy)
+
     def weak_depth(self) -> np.ndarray:
         """(N,) bool: the detection's centre is missing, or its depth rests on less than
         :data:`MIN_DEPTH_SUPPORT` of its mask (unknown support counts as enough)."""
@@ -120,7 +135,7 @@ class CaptureObservation:
         if support is None and self.disparity is not None and self.rig is not None:
             from smallcrop_pipelines.fruitlets.centres import depth_supports
 
-            support = depth_supports(self.detections, self.disparity, self.rig)
+            support = depth_supports(self.pixel_detections(), self.disparity, self.rig)
         if support is not None:
             weak |= np.asarray(support, dtype=np.float64) < MIN_DEPTH_SUPPORT  # NaN: False
         return weak

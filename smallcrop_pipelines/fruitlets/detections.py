@@ -8,7 +8,7 @@ crop at integer pixel ``origin`` (x0, y0) so that a capture with dozens of fruit
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -61,6 +61,16 @@ class FruitletDetection:
         x0, y0 = self.origin
         return np.array(
             [x0 + xs.min(), y0 + ys.min(), x0 + xs.max() + 1, y0 + ys.max() + 1], dtype=np.float64
+        )
+
+    def shifted(self, dx: int, dy: int) -> FruitletDetection:
+        """The same detection in pixels shifted by (dx, dy) (e.g. into a crop: minus its top-left)."""
+        return replace(
+            self,
+            origin=(int(self.origin[0]) + int(dx), int(self.origin[1]) + int(dy)),
+            fit_points=None
+            if self.fit_points is None
+            else self.fit_points + np.array([dx, dy], dtype=np.float64),
         )
 
     def full_mask(self, shape: tuple[int, int]) -> np.ndarray:

@@ -9,7 +9,7 @@ capture, never guessed).
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import lru_cache
 from pathlib import Path
 
@@ -83,6 +83,11 @@ class TagDetection:
     center_px: np.ndarray
     hamming: int
     decision_margin: float
+
+    def shifted(self, dx: float, dy: float) -> TagDetection:
+        """The same tag in pixels shifted by (dx, dy) (e.g. into a crop: minus its top-left)."""
+        d = np.array([dx, dy], dtype=np.float64)
+        return replace(self, corners_px=self.corners_px + d, center_px=self.center_px + d)
 
     @property
     def side_px(self) -> float:

@@ -18,6 +18,7 @@ asset turns its pairwise matches into tracks with
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Sequence
 from typing import Any, ClassVar, Literal
 
 import dagster as dg
@@ -32,6 +33,8 @@ from smallcrop_pipelines.fruitlets.association import (
     CaptureObservation,
     hungarian_match,
 )
+from smallcrop_pipelines.fruitlets.detections import FruitletDetection
+from smallcrop_pipelines.fruitlets.tags import TagDetection
 
 
 class FruitletAssociator(dg.ConfigurableResource, ABC):
@@ -47,6 +50,13 @@ class FruitletAssociator(dg.ConfigurableResource, ABC):
     @abstractmethod
     def describe(self) -> dict[str, Any]:
         """JSON-able description for run metadata; ``"name"`` is the registry key."""
+
+    def pixel_window(
+        self, detections: Sequence[FruitletDetection], tag: TagDetection | None, shape: tuple[int, int]
+    ) -> tuple[int, int, int, int] | None:
+        """For associators that need pixels: the part ``(x0, y0, x1, y1)`` of a capture of
+        ``shape`` (H, W) that :meth:`match` looks at, so that only it is read; None: all of it."""
+        return None
 
 
 class HungarianAssociator(FruitletAssociator):
@@ -173,6 +183,18 @@ class AttentionalAssociator(FruitletAssociator):
             anchor_mode="fill" if self.anchors == "off" else self.anchors,
             reprojection_tolerance=self.reprojection_tolerance,
         )
+
+    def pixel_window(
+        self, detections: Sequence[FruitletDetection], tag: TagDetection | None, shape: tuple[int, int]
+    ) -> tuple[int, int, int, int] | None:
+        """The nodes' :func:`~smallcrop_pipelines.association.features.node_window` (the whole
+        capture without a tag: the features then place nodes relative to the image centre)."""
+        from smallcrop_pipelines.association.features import NODE_WINDOW_MARGIN, node_window
+
+        if tag is None:
+            return None
+        context = self._matcher().model.config.visual_context
+        return node_window(detections, tag, shape, margin=max(NODE_WINDOW_MARGIN, context))
 
     def describe(self) -> dict[str, Any]:
         matcher = self._matcher()

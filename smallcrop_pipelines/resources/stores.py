@@ -73,6 +73,12 @@ class ArrayStoreResource(dg.ConfigurableResource):
         """One array of one partition."""
         return self.store.read_array(asset, partition, name)
 
+    def read_window(
+        self, asset: str, partition: str, name: str, window: tuple[tuple[int, int], ...]
+    ) -> np.ndarray:
+        """Part of one array (``((start, stop), ...)`` over its leading axes); only its chunks are read."""
+        return self.store.read_window(asset, partition, name, window)
+
     def attrs(self, asset: str, partition: str) -> dict[str, Any]:
         """The attributes one partition was written with."""
         return self.store.attrs(asset, partition)

@@ -115,13 +115,14 @@ class _ArrayCache:
         self._bytes = 0
         self._lock = threading.Lock()
 
-    def get(self, key: tuple[str, str, str, str]) -> np.ndarray | None:
+    def get(self, key: tuple[str, str, str, str], index: tuple[slice, ...] = ()) -> np.ndarray | None:
+        """A copy of the cached array (or of its part ``array[index]``), or None."""
         with self._lock:
             array = self._items.get(key)
             if array is None:
                 return None
             self._items.move_to_end(key)
-        return array.copy()
+        return (array[index] if index else array).copy()
 
     def put(self, key: tuple[str, str, str, str], array: np.ndarray) -> None:
         if array.nbytes > self.max_bytes:
@@ -629,6 +630,42 @@ class ArrayStore:
 
         _attrs, array = self._open(asset, partition, load)
         return array
+
+    def read_window(
+        self, asset: str, partition: str, name: str, window: tuple[tuple[int, int], ...]
+    ) -> np.ndarray:
+        """Part of one array: ``array[a0:a1, b0:b1, ...]`` for ``window = ((a0, a1), (b0, b1), ...)``
+        over its leading axes (ends clipped to the shape, as slicing does). Only the chunks that
+        overlap the window are read and decompressed (or it is cut from this process's cache when
+        the whole array is there).
+
+        Raises:
+            PartitionNotFoundError: no whole version of the partition.
+            KeyError: the partition has no array ``name``.
+            ValueError: a window with more axes than the array, or a start above its end.
+        """
+        check_name(name, "name")
+        index = []
+        for lo, hi in window:
+            if not 0 <= int(lo) <= int(hi):
+                raise ValueError(
+                    f"read_window {asset}/{partition}/{name}: bad range ({lo}, {hi}) in {window}"
+                )
+            index.append(slice(int(lo), int(hi)))
+
+        def load(group: zarr.Group, names: list[str], token: str | None) -> np.ndarray:
+            if name not in names:
+                raise KeyError(f"{self.url}/{asset}/{partition}: no array {name!r} (has {names})")
+            array = group[name]
+            if len(index) > array.ndim:
+                raise ValueError(
+                    f"read_window {asset}/{partition}/{name}: {len(index)} axes for a {array.ndim}-d array"
+                )
+            cached = _CACHE.get((self.url, asset, token, name), tuple(index)) if token is not None else None
+            return cached if cached is not None else np.asarray(array[tuple(index)])
+
+        _attrs, part = self._open(asset, partition, load)
+        return part
 
     def _resolve(self, asset: str, partition: str) -> str | None:
         """The group name holding the current whole version: the real name, else the newest whole

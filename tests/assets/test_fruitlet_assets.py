@@ -121,7 +121,7 @@ def test_fruitlet_tracks_reads_one_cluster_tag_at_a_time(monkeypatch):
     monkeypatch.setattr(
         module,
         "_observation",
-        lambda rows, arrays, with_pixels: (
+        lambda rows, arrays, association: (
             built.append(rows["capture_key"].iloc[0]) or rows["capture_key"].iloc[0]
         ),
     )
@@ -137,3 +137,54 @@ def test_fruitlet_tracks_reads_one_cluster_tag_at_a_time(monkeypatch):
     assert built == ["d1/a", "d2/a"]  # tag 7's not read yet: one cluster's pixels in memory
     assert next(by_tag) == (7, ["d1/b", "d2/b"])
     assert next(by_tag, None) is None
+
+
+def test_the_gnn_reads_only_its_window_and_tracks_as_with_the_whole_capture(season, monkeypatch):
+    from smallcrop_pipelines.assets.fruitlets import season_tracks
+    from smallcrop_pipelines.resources.association import AttentionalAssociator, FruitletAssociator
+    from smallcrop_pipelines.resources.stores import stores_for_out
+
+    _, out, _, _, _ = season
+    stores = stores_for_out(out)
+    gnn = AttentionalAssociator()
+    read: list[tuple] = []
+    real_read = type(stores["arrays"]).read_window
+    monkeypatch.setattr(
+        type(stores["arrays"]),
+        "read_window",
+        lambda self, asset, key, name, window: (
+            read.append((name, window)) or real_read(self, asset, key, name, window)
+        ),
+    )
+    windowed = season_tracks(stores["tables"], stores["arrays"], gnn)
+    assert read and all((y1 - y0) * (x1 - x0) < 540 * 720 for _, ((y0, y1), (x0, x1)) in read)
+    stored = TableStore(out / "smallcrop.duckdb").read("fruitlet_tracks")
+    key = ["capture", "detection_id"]
+    assert list(windowed.sort_values(key)["track_id"]) == list(stored.sort_values(key)["track_id"])
+    monkeypatch.setattr(AttentionalAssociator, "pixel_window", FruitletAssociator.pixel_window)  # all of it
+    read.clear()
+    whole = season_tracks(stores["tables"], stores["arrays"], gnn)
+    assert all(window == ((0, 540), (0, 720)) for _, window in read)
+    assert (
+        whole.sort_values(key).reset_index(drop=True).equals(windowed.sort_values(key).reset_index(drop=True))
+    )
+
+
+def test_the_benchmark_compares_the_associators_on_the_stored_season(season):
+    from benchmarks import fruitlets as bench
+    from smallcrop_pipelines.capture.rig import load_rig
+    from smallcrop_pipelines.evaluation.fruitlets import load_truth
+
+    root, out, _, _, _ = season
+    truth, _ = load_truth(root.parent / "truth")
+    days = sorted(set(truth["day"]))
+    text = bench.compare_associators(
+        out, truth, days, load_rig(root / "rig.yaml").baseline_m, ["hungarian", "gnn"], wall_s=10.0
+    )
+    rows = [line for line in text.splitlines() if line.startswith("| hungarian") or line.startswith("| gnn")]
+    assert len(rows) == 2 and rows[1].startswith("| gnn (the default) |")
+    cells = [r.strip("|").split("|") for r in rows]
+    assert all(float(c[1]) > 0 and c[3].strip().endswith("%") for c in cells)
+    assert float(cells[1][6]) == pytest.approx(
+        10.0 / 4, abs=0.01
+    )  # the default's own: the wall time / captures

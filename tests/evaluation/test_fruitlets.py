@@ -265,6 +265,22 @@ def test_vision_growth_recomputed_from_sizes_and_tracks():
     assert row["n_missing_vision"] == 1
 
 
+def test_vision_growth_takes_the_tracks_cluster_class_as_the_pipeline_does():
+    """With ``fruitlet_tracks.in_cluster`` (the track's majority class) a detection classified out
+    of its cluster on one day keeps its size, as in the ``fruitlet_growth`` asset."""
+    sizes, tracks, _truth_rows = _season()
+    own = ev.vision_growth(ev._clean_sizes(sizes), tracks)
+    sizes.loc[(sizes["day"] == D2) & (sizes["detection_id"] == 0), "in_cluster"] = False  # 7/a on day 2
+    assert ev.vision_growth(ev._clean_sizes(sizes), tracks)["n_missing"].iloc[0] == own["n_missing"].iloc[0] + 1
+    by_track = tracks.assign(in_cluster=tracks["track_id"] != "7/d")
+    again = ev.vision_growth(ev._clean_sizes(sizes), by_track)
+    assert again["n_missing"].iloc[0] == own["n_missing"].iloc[0]
+    assert again["mfg_mm"].iloc[0] == pytest.approx(own["mfg_mm"].iloc[0])
+    # and a track out of the cluster takes its detections out even where they were in
+    out = ev.vision_growth(ev._clean_sizes(sizes), tracks.assign(in_cluster=tracks["track_id"] == "7/b"))
+    assert out["n_fruitlets"].iloc[0] == 1
+
+
 def test_load_truth_reads_the_simulator_csvs(tmp_path):
     truth = _truth(TRUTH_D1)
     truth.to_csv(tmp_path / "fruitlets.csv", index=False)

@@ -583,6 +583,33 @@ def test_the_process_cache_returns_copies_of_the_version_read(tmp_path, monkeypa
     assert small.get(("u", "a", "t1", "x")) is None and small.get(("u", "a", "t2", "x")) is not None
 
 
+def test_read_window_returns_the_part_from_chunks_or_cache(tmp_path, monkeypatch):
+    path = tmp_path / "s.zarr"
+    image = np.random.default_rng(0).integers(0, 255, size=(700, 900, 3), dtype=np.uint8)
+    disparity = np.random.default_rng(1).normal(size=(700, 900)).astype(np.float32)
+    disparity[5, 600] = np.nan
+    ArrayStore(path).write("frames", "k", {"left": image, "d": disparity})
+    fresh = ArrayStore(path)  # another process: nothing cached for this version
+    monkeypatch.setattr(arrays_module, "_CACHE", arrays_module._ArrayCache(0))
+    part = fresh.read_window("frames", "k", "left", ((10, 530), (590, 901)))  # end clipped
+    assert part.shape == (520, 310, 3) and np.array_equal(part, image[10:530, 590:900])
+    d = fresh.read_window("frames", "k", "d", ((0, 20), (595, 605)))
+    assert np.array_equal(d, disparity[0:20, 595:605], equal_nan=True) and d.dtype == np.float32
+    # from the cache: cut from the whole array, a copy the caller may write into
+    monkeypatch.setattr(arrays_module, "_CACHE", arrays_module._ArrayCache(1 << 24))
+    store = ArrayStore(path)
+    store.write("frames", "k", {"left": image})
+    cut = store.read_window("frames", "k", "left", ((1, 3), (2, 4)))
+    cut[:] = 0
+    assert np.array_equal(store.read_window("frames", "k", "left", ((1, 3), (2, 4))), image[1:3, 2:4])
+    with pytest.raises(ValueError, match="bad range"):
+        store.read_window("frames", "k", "left", ((5, 2),))
+    with pytest.raises(ValueError, match="4 axes"):
+        store.read_window("frames", "k", "left", ((0, 1),) * 4)
+    with pytest.raises(KeyError, match="no array 'right'"):
+        store.read_window("frames", "k", "right", ((0, 1),))
+
+
 def test_a_group_created_by_another_process_between_check_and_create_is_fine(tmp_path, monkeypatch):
     """Two batch workers writing their first captures into a new store both create the root and
     asset groups; zarr's ``mode="a"`` checks then creates, and the loser of that race got
