@@ -271,7 +271,9 @@ def test_vision_growth_takes_the_tracks_cluster_class_as_the_pipeline_does():
     sizes, tracks, _truth_rows = _season()
     own = ev.vision_growth(ev._clean_sizes(sizes), tracks)
     sizes.loc[(sizes["day"] == D2) & (sizes["detection_id"] == 0), "in_cluster"] = False  # 7/a on day 2
-    assert ev.vision_growth(ev._clean_sizes(sizes), tracks)["n_missing"].iloc[0] == own["n_missing"].iloc[0] + 1
+    assert (
+        ev.vision_growth(ev._clean_sizes(sizes), tracks)["n_missing"].iloc[0] == own["n_missing"].iloc[0] + 1
+    )
     by_track = tracks.assign(in_cluster=tracks["track_id"] != "7/d")
     again = ev.vision_growth(ev._clean_sizes(sizes), by_track)
     assert again["n_missing"].iloc[0] == own["n_missing"].iloc[0]
