@@ -63,6 +63,39 @@ def test_sinkhorn_with_padding_equals_unpadded():
     assert out[0, 4:6, :].exp().max() < 1e-6 and out[0, :, 3:5].exp().max() < 1e-6  # padding: no mass
 
 
+@pytest.mark.parametrize("seed", range(4))
+def test_scaled_sinkhorn_gives_the_log_domain_assignment(seed):
+    """The inference form (scalings of exp(S), float64) against the trained log-domain iterations,
+    on scores of any spread with masked-out entries (a tag against a fruitlet) and padding."""
+    g = torch.Generator().manual_seed(seed)
+    m, n = 3 + seed, 7 - seed
+    s = torch.randn(2, m, n, generator=g) * (1 + 8 * seed)
+    s[torch.rand(2, m, n, generator=g) < 0.2] = -1.0e4
+    ma, mb = torch.ones(2, m, dtype=torch.bool), torch.ones(2, n, dtype=torch.bool)
+    ma[1, -1] = mb[1, -1] = False  # padding in the second pair
+    z = torch.tensor(0.3 * seed - 0.5)
+    ref = log_sinkhorn(s, z, 50, ma, mb)
+    fast = log_sinkhorn(s, z, 50, ma, mb, scaled=True)
+    assert fast.dtype == ref.dtype and fast.shape == ref.shape
+    assert torch.allclose(fast.exp(), ref.exp(), atol=1e-5)
+    # where the assignment is not negligible, the logs agree too
+    big = ref.exp() > 1e-4
+    assert torch.allclose(fast[big], ref[big], atol=1e-3)
+    assert fast[1, m - 1, :].exp().max() < 1e-6  # padding: no mass
+    assert not torch.isnan(fast).any()
+
+
+def test_the_network_uses_the_scaled_form_without_gradients_only():
+    torch.manual_seed(3)
+    model = AttentionalAssociationNet(SMALL).eval()
+    a, b = random_nodes(5, 1), random_nodes(4, 2)
+    with torch.no_grad():
+        fast = model(a, b)
+    slow = model(a, b)  # gradients on: the log domain
+    assert slow.requires_grad and not fast.requires_grad
+    assert torch.allclose(fast.exp(), slow.detach().exp(), atol=1e-5)
+
+
 def test_permuting_input_nodes_permutes_the_assignment():
     torch.manual_seed(0)
     model = AttentionalAssociationNet(SMALL).eval()
