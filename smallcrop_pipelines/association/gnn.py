@@ -33,6 +33,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, fields
 from typing import Any
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -207,7 +208,7 @@ def log_sinkhorn(
     mask_a: torch.Tensor | None = None,
     mask_b: torch.Tensor | None = None,
     *,
-    scaled: bool = False,
+    in_numpy: bool = False,
 ) -> torch.Tensor:
     """Log of the partial assignment ``P̄`` (eq. 5.9–5.10) by log-space Sinkhorn iterations.
 
@@ -216,11 +217,9 @@ def log_sinkhorn(
         dustbin: scalar tensor ``z``, the score of every dustbin entry.
         iters: ``T``.
         mask_a, mask_b: (B, M), (B, N) real rows and columns (default: all real).
-        scaled: the same ``T`` iterations on the scalings ``exp(u)``, ``exp(v)`` of
-            ``exp(S̄ - max S̄)`` in float64 (two operator calls per half-step instead of a
-            log-sum-exp's several: what a small graph's time is made of), then back to logs. The
-            same ``log P̄`` to float rounding (tests); for inference (the log domain's gradients are
-            the ones trained with).
+        in_numpy: the same iterations in numpy, float64, without gradients (for inference:
+            a small graph's time is made of operator calls, and numpy's cost a fraction of
+            torch's on a matrix this small). The same ``log P̄`` to float rounding (tests).
 
     Returns:
         (B, M + 1, N + 1) ``log P̄``: over the real entries, rows sum to 1 and the dustbin row to
@@ -248,8 +247,8 @@ def log_sinkhorn(
         return torch.cat([real, bin_[:, None]], dim=1)
 
     log_mu, log_nu = masses(mask_a, ns), masses(mask_b, ms)
-    if scaled:
-        return _scaled_sinkhorn(couplings, log_mu, log_nu, iters, norm).to(dt)
+    if in_numpy:
+        return _numpy_sinkhorn(couplings, log_mu, log_nu, iters, norm).to(dt)
     u, v = torch.zeros_like(log_mu), torch.zeros_like(log_nu)
     for _ in range(iters):
         u = log_mu - torch.logsumexp(couplings + v[:, None, :], dim=2)
@@ -257,24 +256,31 @@ def log_sinkhorn(
     return couplings + u[:, :, None] + v[:, None, :] - norm[:, None, None]
 
 
-def _scaled_sinkhorn(
+def _numpy_sinkhorn(
     couplings: torch.Tensor, log_mu: torch.Tensor, log_nu: torch.Tensor, iters: int, norm: torch.Tensor
 ) -> torch.Tensor:
-    """:func:`log_sinkhorn`'s iterations on ``a = exp(u + c)``, ``b = exp(v)`` with ``K = exp(S̄ - c)``,
-    ``c = max S̄`` per pair: ``u = log μ - lse(S̄ + v)`` is ``a = μ / (K b)``, ``v = log ν - lse(S̄ + u)``
-    is ``b = ν / (Kᵀ a)``; ``log P̄ = S̄ + log a - c + log b - norm``."""
-    c64 = couplings.double()
-    top = c64.amax(dim=(1, 2), keepdim=True)
-    K = torch.exp(c64 - top)
-    Kt = K.transpose(1, 2)
-    mu, nu = torch.exp(log_mu.double())[:, :, None], torch.exp(log_nu.double())[:, :, None]
-    tiny = torch.finfo(torch.float64).tiny
-    b = torch.ones_like(nu)
-    for _ in range(iters):
-        a = mu / (K @ b).clamp_min(tiny)
-        b = nu / (Kt @ a).clamp_min(tiny)
-    log_a, log_b = torch.log(a.clamp_min(tiny)), torch.log(b.clamp_min(tiny))
-    return c64 + log_a + log_b.transpose(1, 2) - top - norm.double()[:, None, None]
+    """:func:`log_sinkhorn`'s iterations in numpy, float64, pair by pair (no gradients): on an
+    (M + 1) × (N + 1) matrix numpy's calls cost a fraction of torch's."""
+    out = np.empty(tuple(couplings.shape), dtype=np.float64)
+    for k, (C, lm, ln, z) in enumerate(
+        zip(
+            couplings.detach().double().cpu().numpy(),
+            log_mu.detach().double().cpu().numpy(),
+            log_nu.detach().double().cpu().numpy(),
+            norm.detach().double().cpu().numpy(),
+            strict=True,
+        )
+    ):
+        u, v = np.zeros_like(lm), np.zeros_like(ln)
+        for _ in range(iters):
+            M = C + v[None, :]
+            top = M.max(axis=1)
+            u = lm - (top + np.log(np.exp(M - top[:, None]).sum(axis=1)))
+            M = C + u[:, None]
+            top = M.max(axis=0)
+            v = ln - (top + np.log(np.exp(M - top[None, :]).sum(axis=0)))
+        out[k] = C + u[:, None] + v[None, :] - z
+    return torch.from_numpy(out).to(device=couplings.device)
 
 
 def _stack(a: NodeBatch, b: NodeBatch, k: int) -> NodeBatch:
@@ -375,9 +381,11 @@ class AttentionalAssociationNet(nn.Module):
         # a tag never matches a fruitlet: those entries get no mass (only the dustbins are left
         # to a capture's fruitlets when the other capture has none)
         scores = scores.masked_fill((a.tag[:, :, None] > 0.5) != (b.tag[:, None, :] > 0.5), _NEG)
-        # without gradients (inference) the same iterations in the scaled form: a third of the time
-        scaled = not torch.is_grad_enabled()
-        return log_sinkhorn(scores, self.dustbin, self.config.sinkhorn_iters, a.mask, b.mask, scaled=scaled)
+        # without gradients (inference) the same iterations in numpy: a third of the time
+        in_numpy = not torch.is_grad_enabled()
+        return log_sinkhorn(
+            scores, self.dustbin, self.config.sinkhorn_iters, a.mask, b.mask, in_numpy=in_numpy
+        )
 
 
 @dataclass(frozen=True)

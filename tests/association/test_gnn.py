@@ -64,18 +64,20 @@ def test_sinkhorn_with_padding_equals_unpadded():
 
 
 @pytest.mark.parametrize("seed", range(4))
-def test_scaled_sinkhorn_gives_the_log_domain_assignment(seed):
-    """The inference form (scalings of exp(S), float64) against the trained log-domain iterations,
-    on scores of any spread with masked-out entries (a tag against a fruitlet) and padding."""
+def test_numpy_sinkhorn_gives_the_torch_assignment(seed):
+    """The inference form (numpy, float64) against torch's iterations, on scores of any spread
+    (the trained network gives spreads over 1000 — too wide for iterating on exp(S)) with
+    masked-out entries (a tag against a fruitlet) and padding."""
     g = torch.Generator().manual_seed(seed)
     m, n = 3 + seed, 7 - seed
-    s = torch.randn(2, m, n, generator=g) * (1 + 8 * seed)
+    s = torch.randn(2, m, n, generator=g) * (1 + 8 * seed) ** 2
+    s[0, 0, :] -= 1500.0  # a row far below the others
     s[torch.rand(2, m, n, generator=g) < 0.2] = -1.0e4
     ma, mb = torch.ones(2, m, dtype=torch.bool), torch.ones(2, n, dtype=torch.bool)
     ma[1, -1] = mb[1, -1] = False  # padding in the second pair
     z = torch.tensor(0.3 * seed - 0.5)
     ref = log_sinkhorn(s, z, 50, ma, mb)
-    fast = log_sinkhorn(s, z, 50, ma, mb, scaled=True)
+    fast = log_sinkhorn(s, z, 50, ma, mb, in_numpy=True)
     assert fast.dtype == ref.dtype and fast.shape == ref.shape
     assert torch.allclose(fast.exp(), ref.exp(), atol=1e-5)
     # where the assignment is not negligible, the logs agree too
@@ -85,7 +87,7 @@ def test_scaled_sinkhorn_gives_the_log_domain_assignment(seed):
     assert not torch.isnan(fast).any()
 
 
-def test_the_network_uses_the_scaled_form_without_gradients_only():
+def test_the_network_uses_numpy_sinkhorn_without_gradients_only():
     torch.manual_seed(3)
     model = AttentionalAssociationNet(SMALL).eval()
     a, b = random_nodes(5, 1), random_nodes(4, 2)
