@@ -15,7 +15,10 @@ Run ``.venv/bin/python benchmarks/fruitlets.py [--clusters 40] [--days 4] [--see
    (STEP_START → STEP_SUCCESS of every run's event log);
 5. prints size statistics per day (Table 5.1), MAE/MAPE per day (Table 5.2), R², MFG and abscise
    percent (Tables 5.3/5.5), per-module runtimes (Table 5.4), detection, classification and
-   association, each beside the thesis' numbers, and the issue's targets with PASS/FAIL.
+   association, each beside the thesis' numbers, and the issue's targets with PASS/FAIL;
+6. times the work of ``fruitlet_tracks`` with each associator of ``--associators`` (default
+   ``hungarian,gnn``) on the stored season, side by side in this process, with the association
+   accuracy and abscise percent each one gives (*Associators side by side*).
 
 ``--write`` replaces the fruitlet section of ``BENCHMARKS.md`` (machine, date, seed, versions).
 ``--evaluate-only`` skips steps 1–2 and evaluates what ``DIR`` already holds. Without a
