@@ -86,3 +86,26 @@ def test_the_gnn_resource_tracks_a_simulated_cluster(labelled_captures, anchors)
         f for f in fruit_track if f in set(first.fruit_id[first.target]) & set(second.fruit_id[second.target])
     ]
     assert both and all(len(fruit_track[f]) == 1 for f in both)  # each fruit seen on both days: one track
+
+
+def test_the_inference_sinkhorn_gives_the_trained_assignment_on_real_scores(labelled_captures):
+    """The numpy Sinkhorn used without gradients against torch's, on the shipped network's own
+    scores (their spread is over 1000 on these captures — a first, exp-domain version overflowed
+    on), every ordered pair of the fixture's captures and each capture with itself."""
+    import torch
+
+    from smallcrop_pipelines.association.inference import collate
+
+    matcher = GNNMatcher.load(DEFAULT_WEIGHTS, device="cpu")
+    nodes = [matcher.nodes(cap.obs) for cap in labelled_captures]
+    for na in nodes:
+        for nb in nodes:
+            a, b = collate([na], matcher.device), collate([nb], matcher.device)
+            with torch.no_grad():
+                fast = matcher.model(a, b)
+            with torch.enable_grad():
+                slow = matcher.model(a, b).detach()
+            assert torch.isfinite(fast).all()
+            # torch iterates in float32: 50 iterations of it differ from float64 by ~1e-5
+            assert torch.allclose(fast.exp(), slow.exp(), atol=2e-4)
+            assert torch.equal(fast[0, :-1, :-1].argmax(dim=1), slow[0, :-1, :-1].argmax(dim=1))
