@@ -90,8 +90,8 @@ def test_the_gnn_resource_tracks_a_simulated_cluster(labelled_captures, anchors)
 
 def test_the_inference_sinkhorn_gives_the_trained_assignment_on_real_scores(labelled_captures):
     """The numpy Sinkhorn used without gradients against torch's, on the shipped network's own
-    scores (their spread is over 1000 on these captures — a first, exp-domain version overflowed
-    on), every ordered pair of the fixture's captures and each capture with itself."""
+    scores (their spread is over 1000 on these captures, where a first, exp-domain version
+    overflowed), every ordered pair of the fixture's captures and each capture with itself."""
     import torch
 
     from smallcrop_pipelines.association.inference import collate
