@@ -350,10 +350,15 @@ def observation_nodes(obs, *, config, augment: Augment | None = None) -> NodeArr
     """:func:`node_arrays` of a :class:`~smallcrop_pipelines.fruitlets.association.CaptureObservation`.
 
     Raises:
-        ValueError: the observation carries no image.
+        ValueError: the observation carries no image, or a crop without its rig.
     """
     if obs.image is None:
         raise ValueError(f"{obs.day} {obs.capture}: the gnn associator needs the capture's image")
+    if tuple(obs.pixel_offset) != (0, 0) and obs.rig is None:
+        raise ValueError(
+            f"{obs.day} {obs.capture}: an image cropped at {tuple(obs.pixel_offset)} needs the rig "
+            "(the capture's width sets the working resolution)"
+        )
     return node_arrays(
         obs.image,
         obs.disparity,

@@ -96,3 +96,18 @@ def test_the_features_of_the_node_window_crop_are_those_of_the_whole_capture(wid
 
 def test_node_window_without_nodes_is_the_whole_capture():
     assert node_window([], None, (480, 640)) == (0, 0, 640, 480)
+
+
+def test_a_cropped_observation_without_its_rig_is_refused():
+    import dataclasses
+
+    whole = _capture(640, 480, False)
+    crop = dataclasses.replace(
+        whole,
+        image=whole.image[10:, 20:],
+        disparity=whole.disparity[10:, 20:],
+        rig=None,
+        pixel_offset=(20, 10),
+    )
+    with pytest.raises(ValueError, match="needs the rig"):
+        observation_nodes(crop, config=GNNConfig())
