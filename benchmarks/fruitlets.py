@@ -501,16 +501,24 @@ def thesis_pair_ap(growth, days: list[dt.date]) -> tuple[str, float]:
 
 
 def compare_associators(
-    out: Path, truth, days: list[dt.date], baseline_m: float, kinds: list[str], wall_s: float = float("nan")
+    captures: Path,
+    out: Path,
+    truth,
+    days: list[dt.date],
+    baseline_m: float,
+    kinds: list[str],
+    wall_s: float = float("nan"),
 ) -> str:
     """``fruitlet_tracks``' work (:func:`~smallcrop_pipelines.assets.fruitlets.season_tracks`: reading
     the observations and matching, not storing) with each associator on the stored season, side by
     side in this process, and what each gives (association accuracy, track purity, abscise percent
     from the growth model on its tracks). Each is run twice, alternating, and its faster run is
     kept: the first run in a process pays for imports (torch) that the pipeline's own season run
-    has already paid here."""
+    has already paid here. The preset's associator is the one the pipeline ran (with its
+    configuration, :func:`~smallcrop_pipelines.definitions.build_resources`); the others have
+    their defaults."""
     from smallcrop_pipelines.assets.fruitlets import season_tracks
-    from smallcrop_pipelines.definitions import load_preset
+    from smallcrop_pipelines.definitions import build_resources
     from smallcrop_pipelines.evaluation.fruitlets import evaluate
     from smallcrop_pipelines.resources.association import ASSOCIATION_BACKENDS
     from smallcrop_pipelines.resources.stores import stores_for_out
@@ -519,12 +527,13 @@ def compare_associators(
     tables, arrays = stores["tables"], stores["arrays"]
     sizes = tables.read("fruitlet_sizes")
     n_captures = int(sizes.groupby(["day", "capture"]).ngroups) or 1
-    default = (load_preset("local").get("association") or {}).get("kind")
+    configured = build_resources(captures, out)["association"]
+    default = configured.describe()["name"]
     seconds: dict[str, list[float]] = defaultdict(list)
     frames = {}
     for _ in range(2):
         for kind in kinds:
-            backend = ASSOCIATION_BACKENDS[kind]()
+            backend = configured if kind == default else ASSOCIATION_BACKENDS[kind]()
             t0 = time.perf_counter()
             frames[kind] = season_tracks(tables, arrays, backend)
             seconds[kind].append(time.perf_counter() - t0)
@@ -713,6 +722,7 @@ def run(work: Path, args) -> int:
     kinds = [k.strip() for k in args.associators.split(",") if k.strip()]
     if kinds:
         text += "\n" + compare_associators(
+            root,
             out,
             truth,
             sorted(set(truth["day"])),

@@ -179,7 +179,7 @@ def test_the_benchmark_compares_the_associators_on_the_stored_season(season):
     truth, _ = load_truth(root.parent / "truth")
     days = sorted(set(truth["day"]))
     text = bench.compare_associators(
-        out, truth, days, load_rig(root / "rig.yaml").baseline_m, ["hungarian", "gnn"], wall_s=10.0
+        root, out, truth, days, load_rig(root / "rig.yaml").baseline_m, ["hungarian", "gnn"], wall_s=10.0
     )
     rows = [line for line in text.splitlines() if line.startswith("| hungarian") or line.startswith("| gnn")]
     assert len(rows) == 2 and rows[1].startswith("| gnn (the default) |")
