@@ -452,8 +452,8 @@ def format_result(r: dict, threshold: float) -> str:
         + "; every pair of days of a tag. Disparity: the pipeline's default "
         f"SGBM on the rendered pair over its fruitlet depth band ({r.get('sgbm_band', ['?', '?'])[0]} m "
         f"± {r.get('sgbm_band', ['?', 0])[1]:.0%}); tag pose by `tag_pose_from_stereo` (robust plane); fruit centres in the "
-        "tag frame: the median 3-D point of each mask's valid disparities "
-        "(`smallcrop_pipelines.fruitlets.centres.fruit_centre_camera`). "
+        "tag frame: the median 3-D point of each mask's valid disparities moved r/√2 along its "
+        "viewing ray to the fruit's centre (`smallcrop_pipelines.fruitlets.centres.fruit_centre_camera`). "
         "Detections: the truth masks with a detector's faults (misses, ±1 px masks, 3 % wrong classes), "
         "or, in the rows marked so, the classical segmenter's (labelled with the fruit they cover; "
         f"`smallcrop_pipelines/fruitlets/classical.py` sha256 `{r.get('classical_segmenter', '?')}`).",

@@ -23,8 +23,9 @@ DEFAULT_PAIR_RULE = "all"
 #:
 #: (1) The budget of an undisturbed fruitlet, per capture pair up to a week apart:
 #:   * growth: 0.3–0.55 mm a day in diameter in the thinning window, ≤ 3.9 mm in 7 days; the
-#:     median 3-D point of the visible surface moves towards the camera by about half of that,
-#:     ≤ 1.9 mm;
+#:     fruit's centre moves away from its pedicel by about half of that, ≤ 1.9 mm (the measured
+#:     centre is the fruit's, not its visible surface's, which would also move with the camera's
+#:     viewing direction: :mod:`~smallcrop_pipelines.fruitlets.centres`);
 #:   * sway relative to the tag (the plant's sway moves the tag too): ~0.5 mm per axis and day
 #:     (the simulator's default, ``FRUIT_MOVE_STD_M``), so the difference of two days is ~0.7 mm
 #:     per axis, ≤ 2 mm in 3-D at two sigma;

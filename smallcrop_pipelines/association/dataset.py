@@ -49,7 +49,7 @@ from smallcrop_pipelines.sim.season import SeasonLevels
 from smallcrop_pipelines.stereo.disparity import FRUITLET_DEPTH_TOLERANCE, FRUITLET_WORKING_DISTANCE_M
 
 #: Bumped whenever what a record holds or how it is made changes (invalidates caches).
-DATASET_VERSION = 4
+DATASET_VERSION = 5
 #: Simulator sources whose content is part of a cached season's key (a changed simulator never
 #: reuses a season simulated by an older one).
 _SIM_SOURCES = (
@@ -313,8 +313,8 @@ def centres_in_tag_frame(
     rig: StereoRig,
     T_camera_tag: np.ndarray | None,
 ) -> np.ndarray:
-    """(N, 3) fruit centres for association in the tag frame: the median 3-D point of each mask's
-    valid disparities (:func:`~smallcrop_pipelines.fruitlets.centres.fruit_centre_camera`, as the
+    """(N, 3) fruit centres for association in the tag frame: each mask's median 3-D point moved
+    to the fruit's centre (:func:`~smallcrop_pipelines.fruitlets.centres.fruit_centre_camera`, as the
     pipeline's ``fruitlet_sizes`` has them).
 
     NaN rows where the tag pose is unknown or the fruit got too few valid disparities.

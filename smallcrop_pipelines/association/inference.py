@@ -38,7 +38,12 @@ from smallcrop_pipelines.association import DEFAULT_MATCH_THRESHOLD, DEFAULT_PAI
 from smallcrop_pipelines.association.features import NodeArrays, observation_nodes
 from smallcrop_pipelines.association.gnn import AttentionalAssociationNet, mutual_matches
 from smallcrop_pipelines.association.train import collate, file_sha256, load_weights, resolve_device
-from smallcrop_pipelines.fruitlets.association import CaptureObservation, hungarian_match, reprojection_match
+from smallcrop_pipelines.fruitlets.association import (
+    CaptureObservation,
+    hungarian_match,
+    ray_match,
+    reprojection_match,
+)
 
 #: Which mutual-best pairs are kept: "all" (any class, the default: a detector's cluster class is
 #: often wrong — the classical segmenter puts ~16 % of the cluster's fruit out of it — and the
@@ -161,7 +166,8 @@ class GNNMatcher:
         reprojection_tolerance: when set, the detections left unmatched are then paired by the
             Hungarian baseline's reprojection stage
             (:func:`~smallcrop_pipelines.fruitlets.association.reprojection_match`) with this
-            tolerance; None: not.
+            tolerance and by its last stage (:func:`~smallcrop_pipelines.fruitlets.association.ray_match`,
+            after the network); None: neither.
         threads: torch CPU threads for one forward pass (None: torch's setting). The graphs are
             tiny: one thread is the fastest, and on a shared machine extra threads mostly wait
             (measured: ~15 ms per pair with one thread, 10–30× more with two under load).
@@ -296,6 +302,9 @@ class GNNMatcher:
         before the network (the anchors are then the Hungarian baseline with the anchor gate, both
         stages), so the network only decides what geometry could not; without anchors, or with
         ``"veto"``, it pairs what the network left (:attr:`MatchSettings.reprojects_with_anchors`).
+        With a reprojection tolerance the baseline's last stage
+        (:func:`~smallcrop_pipelines.fruitlets.association.ray_match`: both depths weak) runs
+        last, after the network, on what is still unpaired.
         ``anchor_cache``: a dict in which the anchors are kept per setting (for callers that try
         many settings on one pair).
         """
@@ -316,11 +325,14 @@ class GNNMatcher:
                 anchors=anchors,
                 anchor_mode=s.anchor_mode,
             )
-        if s.reprojection_tolerance is None or s.reprojects_with_anchors:
+        if s.reprojection_tolerance is None:
             return pairs
-        return pairs + reprojection_match(
-            previous, current, pairs, tolerance=s.reprojection_tolerance, in_cluster_only=s.rule == "both"
-        )
+        in_cluster_only = s.rule == "both"
+        if not s.reprojects_with_anchors:
+            pairs = pairs + reprojection_match(
+                previous, current, pairs, tolerance=s.reprojection_tolerance, in_cluster_only=in_cluster_only
+            )
+        return pairs + ray_match(previous, current, pairs, in_cluster_only=in_cluster_only)
 
     def _anchors(
         self, previous: CaptureObservation, current: CaptureObservation, s: MatchSettings, cache: dict | None
@@ -346,7 +358,7 @@ class GNNMatcher:
         if gate_m <= 0:
             return []
         return hungarian_match(
-            previous, current, gate_m=gate_m, reprojection_tolerance=reprojection_tolerance
+            previous, current, gate_m=gate_m, reprojection_tolerance=reprojection_tolerance, rays=False
         )
 
     __call__ = match

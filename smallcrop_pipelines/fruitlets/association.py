@@ -11,7 +11,9 @@ capture, so a fruitlet is never in two tracks of one capture.
 :func:`hungarian_match` is the baseline matcher: minimum total distance between tag-relative
 3-D centres, with a distance gate; then (:func:`reprojection_match`) the fruit still unmatched are
 paired where one's centre, seen from the other capture, falls on the other's silhouette (within two
-radii of its centre) — for fruit whose stereo depth failed in one of the two captures.
+radii of its centre) — for fruit whose stereo depth failed in one of the two captures — and
+(:func:`ray_match`) fruit whose depth failed in both where their viewing rays from the two
+captures pass within a radius of each other (the two days' camera poses triangulate the fruit).
 """
 
 from __future__ import annotations
@@ -37,9 +39,10 @@ DEFAULT_GATE_M = 0.008
 #: projected centre is nearer to this fruit than to any neighbour it does not hide; and the
 #: budget of one fruit between two days fills about that much — its mask centroid leaves the
 #: centre's projection when part of it is hidden (up to ~0.4 r for half a disc), the stored centre
-#: is the visible surface's (~0.7 r in front of the centre, so from another viewpoint it shifts
-#: sideways by up to that), and growth, sway and the tag pose add ~1–3 mm (``ANCHOR_GATE_M``),
-#: 0.3–1 r for a 3–5 mm radius. On the development seeds (truth detector with its faults; 304–309
+#: was, when this was chosen, the visible surface's (~0.7 r in front of the centre, so from another
+#: viewpoint it shifts sideways by up to that; it is the fruit's centre since 2026-12-18,
+#: :mod:`~smallcrop_pipelines.fruitlets.centres`), and growth, sway and the tag pose add ~1–3 mm
+#: (``ANCHOR_GATE_M``), 0.3–1 r for a 3–5 mm radius. On the development seeds (truth detector with its faults; 304–309
 #: and 310–313 default, 304–309 and 302–303 hard — the last two sets with the SGBM band before
 #: 2026-12-18; a scratch re-implementation of both stages) the target fruit right went 96.6 /
 #: 93.7 / 77.1 / 77.9 % with 1.0 radii (the first version: "inside the silhouette"), 98.2 / 94.9 /
@@ -68,6 +71,22 @@ REPROJECTION_TOLERANCE = 2.0
 #: in the hard one): their centres are often right, and in 3-D they match fruit that moved along
 #: the line of sight, which the silhouette test cannot.
 MIN_DEPTH_SUPPORT = 0.5
+#: Last stage of the Hungarian baseline (:func:`ray_match`), for pairs whose depth is weak in both
+#: captures: the two viewing rays (camera centre through the mask centroid, in the tag frame) must
+#: pass within this many radii of each other, each detection's radius taken at the depth of its
+#: ray's closest point. One radius: the miss of a true pair is what the fruit moved across the
+#: rays plus its centroid's shift when part of it is hidden — the anchors' 3.1 mm budget
+#: (:data:`~smallcrop_pipelines.association.ANCHOR_GATE_M`, 0.6–1 r at a 3–5 mm radius) and up to
+#: ~0.4 r — while a touching neighbour's centre is two radii away, and only the part of that
+#: across the rays counts, so the tolerance stays at half of it. No depth is used, so nothing
+#: tells a fruit from one behind it on the same ray from both days: it pairs only what the other
+#: stages left. On the development seeds (truth detector with its faults, 300–309 default and
+#: 302–309 hard; centres as :mod:`~smallcrop_pipelines.fruitlets.centres` makes them since
+#: 2026-12-18): in the default setting, true both-weak pairs passed within 1.1 mm (median; 90 %:
+#: 2.1 mm, all within 3.7 mm) with rays 13° apart (median), and 10 % of the wrong both-weak pairs
+#: within 4 mm. Target fruit right: the baseline 98.4 → 98.9 % (default) and 85.6 → 85.8 %
+#: (hard); baseline+gnn (the weights shipped then) 98.3 → 98.6 % and 95.2 → 95.2 %.
+RAY_TOLERANCE = 1.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -152,15 +171,18 @@ def hungarian_match(
     gate_m: float = DEFAULT_GATE_M,
     in_cluster_only: bool = False,
     reprojection_tolerance: float | None = REPROJECTION_TOLERANCE,
+    rays: bool = True,
 ) -> list[tuple[int, int]]:
     """Minimum-distance one-to-one matching of tag-frame centres, pairs farther than ``gate_m`` dropped,
-    then :func:`reprojection_match` among the detections left (``reprojection_tolerance=None``:
-    the first stage alone).
+    then :func:`reprojection_match` and :func:`ray_match` among the detections left
+    (``reprojection_tolerance=None``: the first stage alone).
 
     Args:
         in_cluster_only: match only detections classified as in the tagged cluster (the growth
             model uses only those).
         reprojection_tolerance: of the second stage (:data:`REPROJECTION_TOLERANCE`).
+        rays: run the last stage (:func:`ray_match`) after the second; the gnn associator's
+            anchors leave it to run after the network.
     """
     ia = _candidates(previous, in_cluster_only, need_centre=True)
     ib = _candidates(current, in_cluster_only, need_centre=True)
@@ -173,6 +195,8 @@ def hungarian_match(
         pairs += reprojection_match(
             previous, current, pairs, tolerance=reprojection_tolerance, in_cluster_only=in_cluster_only
         )
+        if rays:
+            pairs += ray_match(previous, current, pairs, in_cluster_only=in_cluster_only)
     return pairs
 
 
@@ -213,6 +237,69 @@ def reprojection_match(
     seen_b[:, ~weak_b] = np.nan
     cost = np.fmin(seen_a, seen_b)  # NaN: neither side weak with the other's centre known
     return _assign(np.where(np.isfinite(cost), cost, np.inf), tolerance, ia, ib)
+
+
+def ray_match(
+    previous: CaptureObservation,
+    current: CaptureObservation,
+    taken: Sequence[tuple[int, int]] = (),
+    *,
+    tolerance: float = RAY_TOLERANCE,
+    in_cluster_only: bool = False,
+) -> list[tuple[int, int]]:
+    """One-to-one pairs among the detections not in ``taken`` whose depth is weak in both captures
+    (:meth:`CaptureObservation.weak_depth`), by how close their viewing rays pass.
+
+    Each detection's ray runs from its camera's centre through its mask centroid, in the tag frame
+    (the capture's tag pose). The cost of a pair is the rays' closest distance in each detection's
+    radii (``sqrt(area / pi)`` px, taken at the depth of its ray's closest point), the larger of the
+    two; pairs whose closest points are not in front of both cameras, or whose rays are parallel, get
+    none. Pairs costing more than ``tolerance`` (:data:`RAY_TOLERANCE`) are dropped.
+
+    Returns no pairs when either capture lacks its tag pose or its rig.
+    """
+    if any(o.T_camera_tag is None or o.rig is None for o in (previous, current)):
+        return []
+    used_a, used_b = {p for p, _ in taken}, {c for _, c in taken}
+    ia = np.array([i for i in _candidates(previous, in_cluster_only) if i not in used_a], dtype=np.int64)
+    ib = np.array([j for j in _candidates(current, in_cluster_only) if j not in used_b], dtype=np.int64)
+    if ia.size == 0 or ib.size == 0:
+        return []
+    ia, ib = ia[previous.weak_depth()[ia]], ib[current.weak_depth()[ib]]
+    if ia.size == 0 or ib.size == 0:
+        return []
+    oa, da, ra = _viewing_rays(previous, ia)
+    ob, db, rb = _viewing_rays(current, ib)
+    normal = np.cross(da[:, None, :], db[None, :, :])  # (len(ia), len(ib), 3)
+    nn = np.einsum("ijk,ijk->ij", normal, normal)
+    w = ob - oa
+    with np.errstate(invalid="ignore", divide="ignore"):
+        miss = np.abs(normal @ w) / np.sqrt(nn)
+        ta = np.einsum("ijk,ijk->ij", np.cross(w, db)[None, :, :], normal) / nn  # along a's ray
+        tb = np.einsum("ijk,ijk->ij", np.cross(w, da)[:, None, :], normal) / nn  # along b's ray
+        cost = np.fmax(miss / (ra[:, None] * ta), miss / (rb[None, :] * tb))
+    ok = (nn > 1e-12) & (ta > 0) & (tb > 0)
+    return _assign(np.where(ok & np.isfinite(cost), cost, np.inf), tolerance, ia, ib)
+
+
+def _viewing_rays(obs: CaptureObservation, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The camera centre (3,) in the tag frame, the unit ray (len(rows), 3) through each detection's
+    mask centroid and each one's angular radius (rad; ``sqrt(area / pi) / fx``; NaN for an empty
+    mask)."""
+    T, rig = obs.T_camera_tag, obs.rig
+    R, t = T[:3, :3], T[:3, 3]
+    dirs = np.full((rows.size, 3), np.nan)
+    radius = np.full(rows.size, np.nan)
+    for k, i in enumerate(rows):
+        det = obs.detections[int(i)]
+        ys, xs = np.nonzero(det.mask)
+        if xs.size == 0:
+            continue
+        u, v = xs.mean() + det.origin[0], ys.mean() + det.origin[1]
+        ray = R.T @ np.array([(u - rig.cx) / rig.fx, (v - rig.cy) / rig.fy, 1.0])
+        dirs[k] = ray / np.linalg.norm(ray)
+        radius[k] = max(np.sqrt(xs.size / np.pi), 0.5) / rig.fx
+    return -R.T @ t, dirs, radius
 
 
 def _candidates(obs: CaptureObservation, in_cluster_only: bool, need_centre: bool = False) -> np.ndarray:

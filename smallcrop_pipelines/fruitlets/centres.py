@@ -1,12 +1,25 @@
-"""A fruitlet's 3-D centre for association: the median 3-D point of its mask's valid disparities.
+"""A fruitlet's 3-D centre for association: the median 3-D point of its mask's valid disparities,
+moved from the fruit's visible surface to its centre.
 
 Association compares where a fruit is on different days, in the cluster tag's frame. The centre
-used for that is the per-axis median of the back-projected mask pixels that have a valid
+used for that starts from the per-axis median of the back-projected mask pixels that have a valid
 disparity: unlike the sizing depth (the largest disparity in a window at the ellipse centre,
 the fruit's near surface; :mod:`~smallcrop_pipelines.fruitlets.sizing`) it does not jump with
 one bright pixel or with how much of the fruit the window covers, so the same fruit lands at
 nearly the same point every day. Occluders in front of the fruit do not count: only the
 detection's own mask pixels do.
+
+That median lies on the surface the camera sees, not at the fruit's centre: for a sphere of
+radius ``r`` seen whole, a point seen at a share ``ρ`` of the disc's radius from its centre lies
+``r √(1 − ρ²)`` in front of the centre, and with ``ρ²`` uniform over the disc's area the median of
+that is ``r / √2`` (:data:`SURFACE_TO_CENTRE`). The camera is somewhere else each day, so the
+offset points a different way in the tag frame each day: left in, a 6 mm fruit's centre moves by
+up to 2 × 2.1 mm between two views from opposite sides, a third of the 8 mm association gate.
+The median point is therefore moved ``r / √2`` further along its viewing ray, ``r`` the half of the
+detection box's longer side at the median's depth (a box cut by an occluder or the image border
+gives a shorter ``r``, so a smaller move, never a larger one). On the development seasons
+(scratch comparison, the shipped weights, 8 mm gate) this raised the Hungarian baseline's matching
+score by 0.1–0.4 points in every setting and detector.
 """
 
 from __future__ import annotations
@@ -20,13 +33,18 @@ from smallcrop_pipelines.fruitlets.detections import FruitletDetection
 
 #: Fewest valid mask disparities that give a centre (fewer: NaN).
 MIN_CENTRE_POINTS = 5
+#: Median distance of a whole sphere's visible surface in front of its centre, in radii: the
+#: median of ``√(1 − ρ²)`` with ``ρ²`` uniform on [0, 1] (module docstring).
+SURFACE_TO_CENTRE = 2.0**-0.5
 
 
 def fruit_centre_camera(
     det: FruitletDetection, disparity: np.ndarray, rig: StereoRig, *, min_points: int = MIN_CENTRE_POINTS
 ) -> np.ndarray:
     """(3,) float64 camera-frame centre of a detection in metres (OpenCV axes of the rectified left
-    camera): the per-axis median of the 3-D points of its mask pixels with a valid disparity.
+    camera): the per-axis median of the 3-D points of its mask pixels with a valid disparity,
+    moved :data:`SURFACE_TO_CENTRE` radii further along its viewing ray (module docstring; the
+    radius is half the detection box's longer side at the median's depth).
 
     Args:
         det: the detection (mask pixels in the full image's coordinates via its ``origin``).
@@ -43,7 +61,10 @@ def fruit_centre_camera(
     z = rig.fx * rig.baseline_m / d
     x = (xs - rig.cx) * z / rig.fx
     y = (ys - rig.cy) * z / rig.fy
-    return np.array([np.median(x), np.median(y), np.median(z)])
+    surface = np.array([np.median(x), np.median(y), np.median(z)])
+    box = det.box_xyxy
+    radius_m = 0.5 * max(box[2] - box[0], box[3] - box[1]) * surface[2] / rig.fx
+    return surface + SURFACE_TO_CENTRE * radius_m * surface / np.linalg.norm(surface)
 
 
 def depth_support(det: FruitletDetection, disparity: np.ndarray, rig: StereoRig) -> float:

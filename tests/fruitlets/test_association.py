@@ -86,6 +86,7 @@ def test_fruit_centre_is_the_median_3d_point_of_the_mask_and_ignores_occluders()
     from smallcrop_pipelines.capture.rig import StereoRig
     from smallcrop_pipelines.fruitlets.centres import (
         MIN_CENTRE_POINTS,
+        SURFACE_TO_CENTRE,
         camera_to_tag,
         fruit_centre_camera,
         fruit_centres_tag,
@@ -97,10 +98,10 @@ def test_fruit_centre_is_the_median_3d_point_of_the_mask_and_ignores_occluders()
     det = FruitletDetection.from_full_mask(hit, 0.9, True)
     c = fruit_centre_camera(det, disparity, rig)
     assert c.shape == (3,)
-    # x, y near the sphere's centre (the visible cap leans towards the camera axis: < 1 mm); z on
-    # its visible surface (between the near pole and the centre)
-    assert np.allclose(c[:2], centre[:2], atol=6e-4)
-    assert centre[2] - radius < c[2] < centre[2] - 0.5 * radius
+    # at the sphere's centre, not on its visible surface (the median surface point lies r/√2 in front)
+    assert np.linalg.norm(c - centre) < 0.1 * radius
+    surface = c - SURFACE_TO_CENTRE * radius * c / np.linalg.norm(c)
+    assert centre[2] - radius < surface[2] < centre[2] - 0.5 * radius
     # a third of the fruit hidden by a leaf 10 cm nearer: the mask excludes the leaf, the centre barely moves
     ys, xs = np.nonzero(hit)
     leaf = np.zeros_like(hit)
@@ -208,6 +209,41 @@ def test_reprojection_stage_works_across_a_different_view():
     dets[1] = _disc((RIG.fx * c[0] / c[2] + RIG.cx, RIG.fy * c[1] / c[2] + RIG.cy), 10)
     b = CaptureObservation(**{**b.__dict__, "detections": dets})
     assert sorted(hungarian_match(a, b)) == [(0, 0), (1, 1)]
+
+
+def test_ray_stage_pairs_a_fruit_whose_depth_failed_in_both_captures():
+    from smallcrop_pipelines.fruitlets.association import ray_match
+
+    # the second capture looks from 30 degrees to the side; fruit 1 has no depth in either capture
+    th = np.radians(30)
+    R = np.array([[np.cos(th), 0, np.sin(th)], [0, 1, 0], [-np.sin(th), 0, np.cos(th)]])
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, [0, 0, 0.25]
+    fruit = [0.015, 0.005, 0.004]
+    a = _seen(0, "a", [[0, 0, 0], fruit], [1.0, 0.0])
+    b = _seen(3, "b", [[0.0005, 0, 0], fruit], [1.0, 0.0], T=T)
+    no_depth = np.array([[0, 0, 0], [np.nan] * 3])
+    a = CaptureObservation(**{**a.__dict__, "centres_tag_m": no_depth})
+    b = CaptureObservation(**{**b.__dict__, "centres_tag_m": no_depth + [[0.0005, 0, 0], [0, 0, 0]]})
+    assert sorted(hungarian_match(a, b)) == [(0, 0), (1, 1)]
+    assert hungarian_match(a, b, rays=False) == [(0, 0)]  # the first two stages cannot pair it
+    assert ray_match(a, b, [(0, 0)]) == [(1, 1)]
+    # moved 2 mm across the rays (0.4 of its 5 mm radius): still paired; a fruit 12 mm beside it
+    # (2.4 radii: a neighbour, its own partner gone) is not
+    for moved, paired in (([0.015, 0.007, 0.004], True), ([0.015, 0.017, 0.004], False)):
+        c = _seen(3, "c", [[0.0005, 0, 0], moved], [1.0, 0.0], T=T)
+        c = CaptureObservation(**{**c.__dict__, "centres_tag_m": b.centres_tag_m})
+        assert (ray_match(a, c, [(0, 0)]) == [(1, 1)]) is paired
+    # a depth that is well supported in one capture is the reprojection stage's, not this one's
+    trusted = CaptureObservation(
+        **{**b.__dict__, "centres_tag_m": np.array([[0.0005, 0, 0], fruit]), "depth_support": np.ones(2)}
+    )
+    assert ray_match(a, trusted, [(0, 0)]) == []
+    # rays through one camera centre (the same pose both days) triangulate nothing
+    same = CaptureObservation(**{**a.__dict__, "day": a.day + dt.timedelta(days=2), "capture": "s"})
+    assert ray_match(a, same, [(0, 0)]) == []
+    # no pose: nothing
+    assert ray_match(a, CaptureObservation(**{**b.__dict__, "T_camera_tag": None})) == []
 
 
 def test_depth_support_must_match_the_detections():
