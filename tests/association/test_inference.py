@@ -185,3 +185,37 @@ def test_the_network_is_not_run_when_the_anchors_hold_every_detection_of_a_captu
     # with tight anchors fruit 1 (5 mm) is left over: the network is asked
     with pytest.raises(AssertionError, match="the network ran"):
         matcher.match(previous, current, anchor_gate_m=0.004, gate_m=0.03)
+
+
+def test_the_ray_stage_pairs_what_the_network_and_the_anchors_left_after_the_network():
+    from smallcrop_pipelines.association.gnn import AttentionalAssociationNet, GNNConfig
+    from smallcrop_pipelines.association.inference import GNNMatcher
+    from smallcrop_pipelines.fruitlets.association import CaptureObservation
+    from tests.fruitlets.test_association import _seen
+
+    # fruit 1 has no depth in either capture; the later one looks from 30 degrees to the side
+    th = np.radians(30)
+    T = np.eye(4)
+    T[:3, :3] = [[np.cos(th), 0, np.sin(th)], [0, 1, 0], [-np.sin(th), 0, np.cos(th)]]
+    T[:3, 3] = [0, 0, 0.25]
+    fruit = [0.015, 0.005, 0.004]
+    previous = _seen(0, "a", [[0, 0, 0], fruit], [1.0, 0.0])
+    current = _seen(3, "b", [[0.0005, 0, 0], fruit], [1.0, 0.0], T=T)
+    no_depth = np.array([[0, 0, 0], [np.nan] * 3])
+    previous = CaptureObservation(**{**previous.__dict__, "centres_tag_m": no_depth})
+    current = CaptureObservation(
+        **{**current.__dict__, "centres_tag_m": no_depth + [[0.0005, 0, 0], [0, 0, 0]]}
+    )
+    na, nb = nodes([True, True]), nodes([True, True])
+    matcher = GNNMatcher(
+        AttentionalAssociationNet(GNNConfig(dim=32, heads=4, layers=2)),
+        gate_m=0.015,
+        anchor_gate_m=0.008,
+        reprojection_tolerance=2.0,
+    )
+    matcher.nodes = lambda obs: na if obs is previous else nb
+    # the network sends fruit 1 to the dustbin: the anchors hold fruit 0 only, the ray stage adds 1
+    matcher.log_assignment = lambda a, b: (log_p_of({(1, 1): 0.9}, 3, 3), na, nb)
+    assert matcher.anchors(previous, current, 0.008, 2.0) == [(0, 0)]
+    assert matcher.match(previous, current) == [(0, 0), (1, 1)]
+    assert matcher.match(previous, current, reprojection_tolerance=None) == [(0, 0)]
