@@ -221,11 +221,7 @@ def reprojection_match(
 
     Returns no pairs when either capture lacks its tag pose or its rig.
     """
-    if any(o.T_camera_tag is None or o.rig is None for o in (previous, current)):
-        return []
-    used_a, used_b = {p for p, _ in taken}, {c for _, c in taken}
-    ia = np.array([i for i in _candidates(previous, in_cluster_only) if i not in used_a], dtype=np.int64)
-    ib = np.array([j for j in _candidates(current, in_cluster_only) if j not in used_b], dtype=np.int64)
+    ia, ib = _leftovers(previous, current, taken, in_cluster_only)
     if ia.size == 0 or ib.size == 0:
         return []
     weak_a, weak_b = previous.weak_depth()[ia], current.weak_depth()[ib]
@@ -258,11 +254,7 @@ def ray_match(
 
     Returns no pairs when either capture lacks its tag pose or its rig.
     """
-    if any(o.T_camera_tag is None or o.rig is None for o in (previous, current)):
-        return []
-    used_a, used_b = {p for p, _ in taken}, {c for _, c in taken}
-    ia = np.array([i for i in _candidates(previous, in_cluster_only) if i not in used_a], dtype=np.int64)
-    ib = np.array([j for j in _candidates(current, in_cluster_only) if j not in used_b], dtype=np.int64)
+    ia, ib = _leftovers(previous, current, taken, in_cluster_only)
     if ia.size == 0 or ib.size == 0:
         return []
     ia, ib = ia[previous.weak_depth()[ia]], ib[current.weak_depth()[ib]]
@@ -291,15 +283,41 @@ def _viewing_rays(obs: CaptureObservation, rows: np.ndarray) -> tuple[np.ndarray
     dirs = np.full((rows.size, 3), np.nan)
     radius = np.full(rows.size, np.nan)
     for k, i in enumerate(rows):
-        det = obs.detections[int(i)]
-        ys, xs = np.nonzero(det.mask)
-        if xs.size == 0:
+        seen = _centroid_radius(obs.detections[int(i)])
+        if seen is None:
             continue
-        u, v = xs.mean() + det.origin[0], ys.mean() + det.origin[1]
+        (u, v), radius_px = seen
         ray = R.T @ np.array([(u - rig.cx) / rig.fx, (v - rig.cy) / rig.fy, 1.0])
         dirs[k] = ray / np.linalg.norm(ray)
-        radius[k] = max(np.sqrt(xs.size / np.pi), 0.5) / rig.fx
+        radius[k] = radius_px / rig.fx
     return -R.T @ t, dirs, radius
+
+
+def _leftovers(
+    previous: CaptureObservation,
+    current: CaptureObservation,
+    taken: Sequence[tuple[int, int]],
+    in_cluster_only: bool,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The candidate detections of each capture not in ``taken`` (none when either capture lacks
+    its tag pose or its rig: the later stages need both)."""
+    empty = np.zeros(0, dtype=np.int64)
+    if any(o.T_camera_tag is None or o.rig is None for o in (previous, current)):
+        return empty, empty
+    used_a, used_b = {p for p, _ in taken}, {c for _, c in taken}
+    ia = np.array([i for i in _candidates(previous, in_cluster_only) if i not in used_a], dtype=np.int64)
+    ib = np.array([j for j in _candidates(current, in_cluster_only) if j not in used_b], dtype=np.int64)
+    return ia, ib
+
+
+def _centroid_radius(det: FruitletDetection) -> tuple[np.ndarray, float] | None:
+    """A detection's mask centroid (capture px) and equivalent radius ``sqrt(area / pi)`` (px, at
+    least 0.5); None for an empty mask."""
+    ys, xs = np.nonzero(det.mask)
+    if xs.size == 0:
+        return None
+    centroid = np.array([xs.mean() + det.origin[0], ys.mean() + det.origin[1]])
+    return centroid, max(float(np.sqrt(xs.size / np.pi)), 0.5)
 
 
 def _candidates(obs: CaptureObservation, in_cluster_only: bool, need_centre: bool = False) -> np.ndarray:
@@ -329,13 +347,12 @@ def _silhouette_distance(obs: CaptureObservation, rows: np.ndarray, points_tag: 
         uv = np.stack([rig.fx * cam[:, 0] / z + rig.cx, rig.fy * cam[:, 1] / z + rig.cy], axis=1)
     out = np.empty((rows.size, uv.shape[0]))
     for k, i in enumerate(rows):
-        det = obs.detections[int(i)]
-        ys, xs = np.nonzero(det.mask)
-        if xs.size == 0:
+        seen = _centroid_radius(obs.detections[int(i)])
+        if seen is None:
             out[k] = np.nan
             continue
-        centroid = np.array([xs.mean() + det.origin[0], ys.mean() + det.origin[1]])
-        out[k] = np.linalg.norm(uv - centroid, axis=1) / max(np.sqrt(xs.size / np.pi), 0.5)
+        centroid, radius = seen
+        out[k] = np.linalg.norm(uv - centroid, axis=1) / radius
     return out
 
 

@@ -136,8 +136,6 @@ def test_the_matcher_can_pair_what_the_network_leaves_by_reprojection():
 
 
 def test_with_fill_anchors_the_reprojection_stage_runs_before_the_network():
-    from smallcrop_pipelines.association.gnn import AttentionalAssociationNet, GNNConfig
-    from smallcrop_pipelines.association.inference import GNNMatcher
     from smallcrop_pipelines.fruitlets.association import CaptureObservation
     from tests.fruitlets.test_association import _seen
 
@@ -150,14 +148,7 @@ def test_with_fill_anchors_the_reprojection_stage_runs_before_the_network():
     )
     na, nb = nodes([True, True]), nodes([True, True, True])
     log_p = log_p_of({(1, 1): 0.9, (2, 3): 0.9, (3, 2): 0.9}, 3, 4)
-    matcher = GNNMatcher(
-        AttentionalAssociationNet(GNNConfig(dim=32, heads=4, layers=2)),
-        gate_m=0.015,
-        anchor_gate_m=0.008,
-        reprojection_tolerance=2.0,
-    )
-    matcher.nodes = lambda obs: na if obs is previous else nb
-    matcher.log_assignment = lambda a, b: (log_p, na, nb)
+    matcher = _baseline_then_network(previous, na, nb, log_p)
     # the baseline's two stages first: fruit 0 in 3-D, fruit 1 where its centre projects
     assert matcher.anchors(previous, current, 0.008, 2.0) == [(0, 0), (1, 1)]
     assert matcher.match(previous, current) == [(0, 0), (1, 1)]
@@ -188,8 +179,6 @@ def test_the_network_is_not_run_when_the_anchors_hold_every_detection_of_a_captu
 
 
 def test_the_ray_stage_pairs_what_the_network_and_the_anchors_left_after_the_network():
-    from smallcrop_pipelines.association.gnn import AttentionalAssociationNet, GNNConfig
-    from smallcrop_pipelines.association.inference import GNNMatcher
     from smallcrop_pipelines.fruitlets.association import CaptureObservation
     from tests.fruitlets.test_association import _seen
 
@@ -207,6 +196,19 @@ def test_the_ray_stage_pairs_what_the_network_and_the_anchors_left_after_the_net
         **{**current.__dict__, "centres_tag_m": no_depth + [[0.0005, 0, 0], [0, 0, 0]]}
     )
     na, nb = nodes([True, True]), nodes([True, True])
+    # the network sends fruit 1 to the dustbin: the anchors hold fruit 0 only, the ray stage adds 1
+    matcher = _baseline_then_network(previous, na, nb, log_p_of({(1, 1): 0.9}, 3, 3))
+    assert matcher.anchors(previous, current, 0.008, 2.0) == [(0, 0)]
+    assert matcher.match(previous, current) == [(0, 0), (1, 1)]
+    assert matcher.match(previous, current, reprojection_tolerance=None) == [(0, 0)]
+
+
+def _baseline_then_network(previous, na, nb, log_p):
+    """A small untrained matcher set up as the default combination (8 mm anchors with the
+    reprojection stage, the network within 15 mm), whose network returns ``log_p`` on ``na``, ``nb``."""
+    from smallcrop_pipelines.association.gnn import AttentionalAssociationNet, GNNConfig
+    from smallcrop_pipelines.association.inference import GNNMatcher
+
     matcher = GNNMatcher(
         AttentionalAssociationNet(GNNConfig(dim=32, heads=4, layers=2)),
         gate_m=0.015,
@@ -214,8 +216,5 @@ def test_the_ray_stage_pairs_what_the_network_and_the_anchors_left_after_the_net
         reprojection_tolerance=2.0,
     )
     matcher.nodes = lambda obs: na if obs is previous else nb
-    # the network sends fruit 1 to the dustbin: the anchors hold fruit 0 only, the ray stage adds 1
-    matcher.log_assignment = lambda a, b: (log_p_of({(1, 1): 0.9}, 3, 3), na, nb)
-    assert matcher.anchors(previous, current, 0.008, 2.0) == [(0, 0)]
-    assert matcher.match(previous, current) == [(0, 0), (1, 1)]
-    assert matcher.match(previous, current, reprojection_tolerance=None) == [(0, 0)]
+    matcher.log_assignment = lambda a, b: (log_p, na, nb)
+    return matcher
