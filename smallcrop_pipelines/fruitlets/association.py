@@ -42,9 +42,10 @@ DEFAULT_GATE_M = 0.008
 #: was, when this was chosen, the visible surface's (~0.7 r in front of the centre, so from another
 #: viewpoint it shifts sideways by up to that; it is the fruit's centre since 2026-12-18,
 #: :mod:`~smallcrop_pipelines.fruitlets.centres`), and growth, sway and the tag pose add ~1–3 mm
-#: (``ANCHOR_GATE_M``), 0.3–1 r for a 3–5 mm radius. On the development seeds (truth detector with its faults; 304–309
-#: and 310–313 default, 304–309 and 302–303 hard — the last two sets with the SGBM band before
-#: 2026-12-18; a scratch re-implementation of both stages) the target fruit right went 96.6 /
+#: (``ANCHOR_GATE_M``), 0.3–1 r for a 3–5 mm radius. On the development seeds (truth detector
+#: with its faults; 304–309 and 310–313 default, 304–309 and 302–303 hard — the last two sets
+#: with the SGBM band before 2026-12-18; a scratch re-implementation of both stages) the target
+#: fruit right went 96.6 /
 #: 93.7 / 77.1 / 77.9 % with 1.0 radii (the first version: "inside the silhouette"), 98.2 / 94.9 /
 #: 79.6 / 78.5 % with 2.0, 98.6 / 95.9 / 80.4 / 82.9 % with 3.0 but with more pairs of a fruit that
 #: was gone (5 against 2 on 302–303); the true pairs the first version missed were mostly 1.1–2.0

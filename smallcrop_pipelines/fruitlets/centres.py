@@ -19,7 +19,8 @@ The median point is therefore moved ``r / √2`` further along its viewing ray, 
 detection box's longer side at the median's depth (a box cut by an occluder or the image border
 gives a shorter ``r``, so a smaller move, never a larger one). On the development seasons
 (scratch comparison, the shipped weights, 8 mm gate) this raised the Hungarian baseline's matching
-score by 0.1–0.4 points in every setting and detector.
+score by 0.1–0.4 points in every setting and detector; on the association benchmark's evaluation
+seeds its 3-D stage alone moved by −0.9 to +0.8 points (BENCHMARKS.md, 2026-12-18): within noise.
 """
 
 from __future__ import annotations
