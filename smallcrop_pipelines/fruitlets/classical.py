@@ -19,10 +19,12 @@ simulator, flash captures). Steps, with every scale derived from the rig and the
    the largest outward step of the distance to the fruit's own colour (median of its inner
    disc). A first pass on every third ray drops candidates with an edge on fewer than
    ``coarse_unoccluded`` of them (most texture blobs); where the full pass samples at the same
-   step, its rays are reused. A boundary point is **occluded** when the
-   disparity just outside it is nearer than the fruit (something in front), or the ray leaves
-   the image, or it has no edge; occluded points bound the visible mask but are not used for
-   the size.
+   step, its rays are reused. The fruit's disparity is the largest of its inner disc's that is
+   its own surface's (:func:`_fruit_disparity`: a touching fruit or a leaf nearer than the disc's
+   median by more than a sphere's span is not the fruit). A boundary point is **occluded** when
+   the disparity just outside it is nearer than the fruit (something in front), or the ray
+   leaves the image, or it has no edge; occluded points bound the visible mask (which keeps
+   nothing nearer than the fruit) but are not used for the size.
 4. **Fit and checks.** ``cv2.fitEllipse`` on the unoccluded boundary points, refitted without
    the points off it by more than edge noise and a fruitlet's out-of-roundness
    (``stray_px``/``stray_fraction``: inside, an occluder of the fruit's own depth; outside,
@@ -303,7 +305,7 @@ class _Traced:
     boundary: np.ndarray  # (N, n, 2) x, y
     occluded: np.ndarray  # (N, n) bool
     step: np.ndarray  # (N, n) feature step at the boundary
-    fruit_d: np.ndarray  # (N,) largest disparity over the inner disc (NaN: none)
+    fruit_d: np.ndarray  # (N,) the fruit's largest disparity over the inner disc (NaN: none)
     ok: np.ndarray  # (N,) False where the inner disc had too few samples
 
 
@@ -314,9 +316,10 @@ def _ray_step(r: float) -> float:
 
 def _merge_rays(a: _Traced, keep: np.ndarray, rays_a: np.ndarray, b: _Traced, rays_b: np.ndarray, n: int):
     """One :class:`_Traced` over all ``n`` rays from the rows ``keep`` of ``a`` (rays ``rays_a``)
-    and ``b`` (rays ``rays_b``, the same candidates). The occlusion flags of each part were set
-    against its own fruit disparity (the largest over its rays), at most the merged one: a
-    boundary point is then flagged a little more readily, never less."""
+    and ``b`` (rays ``rays_b``, the same candidates). The fruit disparity is the larger of the
+    two parts' (:func:`_fruit_disparity` over each part's rays: the same surface, sampled on
+    interleaved rays); the occlusion flags of each part were set against its own, at most the
+    merged one: a boundary point is then flagged a little more readily, never less."""
     N = len(b.fruit_d)
     boundary = np.empty((N, n, 2))
     occluded = np.empty((N, n), dtype=bool)
@@ -325,12 +328,40 @@ def _merge_rays(a: _Traced, keep: np.ndarray, rays_a: np.ndarray, b: _Traced, ra
         boundary[:, rays] = src.boundary[rows]
         occluded[:, rays] = src.occluded[rows]
         step[:, rays] = src.step[rows]
-    fruit_d = np.fmax(a.fruit_d[keep], b.fruit_d)  # largest disparity over both sets of rays
+    fruit_d = np.fmax(a.fruit_d[keep], b.fruit_d)
     return _Traced(boundary, occluded, step, fruit_d, a.ok[keep] & b.ok)
 
 
+def _fruit_disparity(inner_d: np.ndarray, r: float, fx: float, margin_px: float) -> np.ndarray:
+    """The fruit's largest disparity (its nearest point) from ``inner_d`` (N, M), the disparities
+    sampled over each candidate's inner disc (``ρ ≤ 0.6``, NaN invalid); NaN where none is valid.
+
+    The largest value over the disc would be an occluder's wherever something nearer covers part
+    of it — a touching fruit in front, a leaf's edge — and would then make the occluder part of the
+    fruit (its mask keeps what is not nearer than ``fruit_d``, and its rays call an edge occluded
+    only against something nearer). The disc's median is the surface covering most of it, the
+    fruit's for a candidate on a fruit at least half visible there; a sphere's surface over the
+    disc spans ``ΔZ = R (1 − √(1 − 0.6²)) = 0.2 R``, i.e. ``Δd = d ΔZ / Z = 0.2 d r / fx`` px, so
+    values more than that and ``margin_px`` above the median are something in front of it.
+    Development seasons against the disc's largest value (``benchmarks/detection.py --compare``):
+    seeds 1101, 1202, 1303 (10 clusters × 4 days, 387 target fruit) target recall 95.6 → 96.6 %,
+    in-cluster precision 84.9 → 86.1 %; seeds 101–808 (6 × 2, 326) recall 95.4 % both,
+    in-cluster precision 89.9 → 90.7 %; sizes and speed unchanged.
+    """
+    finite = np.isfinite(inner_d)
+    k = finite.sum(axis=1)
+    srt = np.sort(np.where(finite, inner_d, -np.inf), axis=1)  # invalid first (faster than nanmedian)
+    m = inner_d.shape[1]
+    rows = np.arange(len(inner_d))
+    lo, hi = np.minimum(m - k + (k - 1) // 2, m - 1), np.minimum(m - k + k // 2, m - 1)
+    med = 0.5 * (srt[rows, lo] + srt[rows, hi])
+    limit = med * (1.0 + 0.2 * r / fx) + margin_px
+    below = np.where(srt <= limit[:, None], srt, -np.inf).max(axis=1)
+    return np.where(k > 0, below, np.nan)
+
+
 def _trace(
-    features, disparity, xs, ys, r, params, shape, rays=None, ref=None, step=None
+    features, disparity, xs, ys, r, params, shape, fx, rays=None, ref=None, step=None
 ) -> tuple[_Traced, np.ndarray]:
     """Boundaries of candidates ``(xs[i], ys[i])`` of radius ``r``, all at once.
 
@@ -397,17 +428,14 @@ def _trace(
     bx = xs[:, None] + cos[None, :] * tb
     by = ys[:, None] + sin[None, :] * tb
     boundary = np.stack([bx, by], axis=2).astype(np.float64)
-    # disparity of the fruit (max over its inner disc) and just outside each boundary point
+    # disparity of the fruit (its nearest point over its inner disc) and just outside each boundary point
     tin = t[t <= 0.6 * r]
     inner_d = _sample(
         disparity,
         xs.astype(np.float32)[:, None, None] + cos[None, :, None] * tin[None, None, :],
         ys.astype(np.float32)[:, None, None] + sin[None, :, None] * tin[None, None, :],
     ).reshape(N, -1)
-    has_d = np.isfinite(inner_d).any(axis=1)
-    fruit_d = np.full(N, np.nan)
-    if has_d.any():
-        fruit_d[has_d] = np.nanmax(inner_d[has_d], axis=1)
+    fruit_d = _fruit_disparity(inner_d, r, fx, params.occluder_margin_px)
     out_t = tb[..., None] + np.array([2.0, 3.5, 5.0], np.float32)[None, None, :]
     od = _sample(
         disparity,
@@ -622,7 +650,7 @@ def segment_fruitlets(
     for r in np.unique(cands[sel, 2]) if len(sel) else []:
         js = sel[cands[sel, 2] == r]
         xs, ys = cands[js, 0], cands[js, 1]
-        tr, ref = _trace(features, disparity, xs, ys, float(r), p, (h, w), rays=coarse_rays, step=1.0)
+        tr, ref = _trace(features, disparity, xs, ys, float(r), p, (h, w), rig.fx, rays=coarse_rays, step=1.0)
         go = tr.ok & ((~tr.occluded).mean(axis=1) >= p.coarse_unoccluded)
         if explain is not None:
             for x, y, ok, g in zip(xs, ys, tr.ok, go, strict=True):
@@ -634,10 +662,10 @@ def segment_fruitlets(
         js, xs, ys = js[go], xs[go], ys[go]
         if _ray_step(float(r)) == 1.0:  # the coarse rays were traced as the full pass would: reuse them
             rest = np.setdiff1d(np.arange(p.n_rays), coarse_rays)
-            more, _ = _trace(features, disparity, xs, ys, float(r), p, (h, w), rays=rest, ref=ref[go])
+            more, _ = _trace(features, disparity, xs, ys, float(r), p, (h, w), rig.fx, rays=rest, ref=ref[go])
             tr = _merge_rays(tr, go, coarse_rays, more, rest, p.n_rays)
         else:
-            tr, _ = _trace(features, disparity, xs, ys, float(r), p, (h, w), ref=ref[go])
+            tr, _ = _trace(features, disparity, xs, ys, float(r), p, (h, w), rig.fx, ref=ref[go])
         for row, j in enumerate(js.tolist()):
             traced[j] = (tr, row)
 

@@ -200,10 +200,10 @@ def test_merged_coarse_and_remaining_rays_equal_one_full_trace():
     xs, ys, r = np.array([300.0, 150.0]), np.array([170.0, 250.0]), 28.8
     coarse = np.arange(0, p.n_rays, 3)
     rest = np.setdiff1d(np.arange(p.n_rays), coarse)
-    a, ref = _trace(feats, disparity, xs, ys, r, p, image.shape[:2], rays=coarse, step=1.0)
+    a, ref = _trace(feats, disparity, xs, ys, r, p, image.shape[:2], RIG.fx, rays=coarse, step=1.0)
     keep = np.array([True, True])
-    b, _ = _trace(feats, disparity, xs, ys, r, p, image.shape[:2], rays=rest, ref=ref)
-    full, _ = _trace(feats, disparity, xs, ys, r, p, image.shape[:2], ref=ref)
+    b, _ = _trace(feats, disparity, xs, ys, r, p, image.shape[:2], RIG.fx, rays=rest, ref=ref)
+    full, _ = _trace(feats, disparity, xs, ys, r, p, image.shape[:2], RIG.fx, ref=ref)
     merged = _merge_rays(a, keep, coarse, b, rest, p.n_rays)
     np.testing.assert_allclose(merged.boundary, full.boundary, atol=1e-4)
     np.testing.assert_array_equal(merged.step, full.step)
@@ -285,3 +285,49 @@ def test_explain_says_why_an_outsized_fruit_and_a_flat_disc_were_dropped():
     at_disc = [e for e in log if np.hypot(e["x"] - 300, e["y"] - 170) < 5 and e["r"] > 0.7 * r_px]
     assert any(e["stage"] == "depth bump not a sphere's" for e in at_disc)
     assert not any(e["stage"] == "kept" for e in at_disc)
+
+
+def test_the_fruits_disparity_is_its_own_surfaces_not_a_nearer_occluders():
+    """Over a candidate's inner disc the fruit's nearest point counts, not something nearer that
+    covers part of the disc (a touching fruit in front): values more than a sphere's span
+    (0.2 d r / fx) and the margin above the disc's median are left out; with nothing in front the
+    largest value is kept, and no valid value gives NaN."""
+    from smallcrop_pipelines.fruitlets.classical import _fruit_disparity
+
+    rng = np.random.default_rng(3)
+    fruit = 290.0 + rng.uniform(-0.4, 0.4, (4, 300)).astype(np.float32)
+    fruit[1, :100] = 297.0  # a third of the disc is a fruit in front, 7 px nearer
+    fruit[2] = np.nan
+    fruit[3, ::3] = np.nan
+    d = _fruit_disparity(fruit, 20.0, 1750.0, 1.5)
+    assert d[0] == pytest.approx(np.nanmax(fruit[0]))
+    assert d[1] == pytest.approx(np.max(fruit[1, 100:]))  # the fruit's own nearest point
+    assert np.isnan(d[2])
+    assert d[3] == pytest.approx(np.nanmax(fruit[3]))
+    # the sphere's own span is within the limit: a disc whose values rise 0.2 d r / fx is whole
+    span = 290.0 * 0.2 * 20.0 / 1750.0
+    ramp = np.linspace(290.0 - span / 2, 290.0 + span / 2, 300)[None]
+    assert _fruit_disparity(ramp, 20.0, 1750.0, 0.0)[0] == pytest.approx(ramp.max())
+
+
+def test_a_touching_fruit_in_front_is_left_out_of_the_fruit_behind_it():
+    """A small fruit 2 cm nearer covers part of a large fruit's inner disc: the large fruit keeps
+    its own depth, so the small one is not part of its mask, and is found as a fruit of its own.
+    (With the disc's largest disparity as the fruit's, the large fruit took the small one's depth
+    and the whole small fruit into its mask, and the small fruit was not found.)"""
+    image, disparity, tag = _scene([((300, 170), 0.006)])  # 12 mm, 14.4 px radius
+    ys, xs = np.mgrid[: RIG.height, : RIG.width]
+    u, v, radius_m, z = 312.0, 170.0, 0.003, Z_M - 0.02
+    r_px = radius_m * RIG.fx / z
+    rho2 = ((xs - u) ** 2 + (ys - v) ** 2) / r_px**2
+    front = rho2 < 1
+    shade = np.sqrt(np.clip(1 - rho2, 0, 1))
+    image[front] = (np.array([150.0, 200.0, 90.0]) * shade[front, None] + 15).astype(np.uint8)
+    disparity[front] = (RIG.fx * RIG.baseline_m / (z - radius_m * shade[front])).astype(np.float32)
+    fruits = segment_fruitlets(image, disparity, RIG, tag)
+    masks = [f.detection.full_mask(disparity.shape) for f in fruits]
+    big = min(range(len(fruits)), key=lambda i: np.hypot(*(fruits[i].centre_px - [300, 170])))
+    own = RIG.fx * RIG.baseline_m / (Z_M - 0.006)  # the large fruit's nearest point
+    assert fruits[big].disparity_px == pytest.approx(own, abs=2.5)
+    assert (masks[big] & front).sum() < 0.05 * front.sum()
+    assert any(i != big and (m & front).sum() > 0.7 * front.sum() for i, m in enumerate(masks))
