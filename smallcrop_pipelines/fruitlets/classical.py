@@ -17,7 +17,9 @@ simulator, flash captures). Steps, with every scale derived from the rig and the
    centre, ``n_rays`` rays sample shading-invariant colour features (chromaticity and log
    brightness, :func:`_shading_invariant`); the boundary on a ray is the sub-pixel middle of
    the largest outward step of the distance to the fruit's own colour (median of its inner
-   disc). A first pass on every third ray drops candidates with an edge on fewer than
+   disc), and not beyond where the disparity along the ray falls behind the fruit's rim
+   (``depth_edge_px``: a colour edge farther out is the surface behind the fruit's). A first
+   pass on every third ray drops candidates with an edge on fewer than
    ``coarse_unoccluded`` of them (most texture blobs); where the full pass samples at the same
    step, its rays are reused. The fruit's disparity is the largest of its inner disc's that is
    its own surface's (:func:`_fruit_disparity`: a touching fruit or a leaf nearer than the disc's
@@ -115,6 +117,16 @@ class ClassicalParams:
     #: A boundary point is occluded when the disparity just outside it exceeds the fruit's
     #: maximum disparity by more than this (px).
     occluder_margin_px: float = 1.5
+    #: A ray's boundary lies at most this far (px) beyond the first point where the disparity
+    #: along it falls behind the fruit's rim (:func:`_trace`): the surface behind the fruit starts
+    #: there, and a colour edge farther out (a leaf's edge, the far side of a touching fruit
+    #: behind it) is not the fruit's. Stereo matching spreads a near object's disparity outward
+    #: over its background, rarely the background's inward by more than one matched pixel — 2 px
+    #: at the default half-resolution SGBM. ``inf`` ignores the disparity. (Development seasons
+    #: 1101–1303 / 101–808 against ``inf``: target recall 96.6 / 95.4 % both, precision 75.8 →
+    #: 77.1 / 81.4 → 83.5 %, size-error std 0.282 → 0.274 / 0.301 → 0.295 mm, target fruit sized
+    #: 207 → 232 / 191 → 200; 1 px: 227 / 199 sized, 3 px: 234 sized on 1101–1303.)
+    depth_edge_px: float = 2.0
     #: Boundary roughness (RMS distance of the unoccluded boundary to its ellipse, relative to the
     #: ellipse's radius) at which the score falls by 1/e: fruit outlines are smooth ellipses.
     rms_scale: float = 0.07
@@ -367,9 +379,10 @@ def _trace(
 
     On each ray the feature distance to the fruit's colour (median of its inner disc) is
     sampled every ``step`` px (default :func:`_ray_step`); the boundary is where the step
-    ``mean(outside 3 px) - mean(inside 3 px)`` is largest over ``0.5 r .. 1.9 r``, refined to the
-    sub-pixel crossing of the half level between the two means (unbiased for a blurred step edge).
-    ``rays`` picks ray indices out of ``n_rays`` (default all); ``ref`` (N, 3) gives the fruit
+    ``mean(outside 3 px) - mean(inside 3 px)`` is largest over ``0.5 r .. 1.9 r`` — and not more
+    than ``params.depth_edge_px`` beyond where the disparity along the ray first falls behind the
+    fruit's rim — refined to the sub-pixel crossing of the half level between the two means
+    (unbiased for a blurred step edge). ``rays`` picks ray indices out of ``n_rays`` (default all); ``ref`` (N, 3) gives the fruit
     colours (default: measured). Returns the boundaries and the fruit colours.
     """
     h, w = shape
@@ -404,8 +417,22 @@ def _trace(
     inside = (csum[:, :, idx] - csum[:, :, idx - k]) / k
     outside = (csum[:, :, idx + k] - csum[:, :, idx]) / k
     contrast = outside - inside
-    allowed = (t[idx] >= 0.5 * r) & (t[idx] <= 1.9 * r)
-    contrast = np.where(allowed[None, None, :], contrast, -np.inf)
+    allowed = ((t[idx] >= 0.5 * r) & (t[idx] <= 1.9 * r))[None, None, :]
+    # disparity along the rays: the fruit's (its nearest point over its inner disc), and where
+    # the surface behind it starts
+    ray_d = _sample(disparity, X, Y)  # (N, n, T)
+    fruit_d = _fruit_disparity(ray_d[:, :, t <= 0.6 * r].reshape(N, -1), r, fx, params.occluder_margin_px)
+    if math.isfinite(params.depth_edge_px):
+        # the fruit's rim (its silhouette, at its centre's depth) is r/fx of its nearest point's
+        # disparity behind it; two samples in a row behind that (less the margin) are the surface
+        # behind the fruit, and the boundary is not farther out than where it starts
+        with np.errstate(invalid="ignore"):
+            rim = fruit_d * (1.0 - r / fx) - params.occluder_margin_px
+            behind = (ray_d < rim[:, None, None]) & (t >= 0.5 * r)[None, None, :]
+        behind = behind[..., :-1] & behind[..., 1:]
+        t_behind = np.where(behind.any(axis=2), t[np.argmax(behind, axis=2)], np.inf)  # (N, n)
+        allowed = allowed & (t[idx][None, None, :] <= t_behind[..., None] + params.depth_edge_px)
+    contrast = np.where(allowed, contrast, -np.inf)
     best = np.argmax(contrast, axis=2)  # (N, n)
     take = best[..., None]
     step_de = np.take_along_axis(contrast, take, 2)[..., 0]
@@ -428,14 +455,7 @@ def _trace(
     bx = xs[:, None] + cos[None, :] * tb
     by = ys[:, None] + sin[None, :] * tb
     boundary = np.stack([bx, by], axis=2).astype(np.float64)
-    # disparity of the fruit (its nearest point over its inner disc) and just outside each boundary point
-    tin = t[t <= 0.6 * r]
-    inner_d = _sample(
-        disparity,
-        xs.astype(np.float32)[:, None, None] + cos[None, :, None] * tin[None, None, :],
-        ys.astype(np.float32)[:, None, None] + sin[None, :, None] * tin[None, None, :],
-    ).reshape(N, -1)
-    fruit_d = _fruit_disparity(inner_d, r, fx, params.occluder_margin_px)
+    # disparity just outside each boundary point
     out_t = tb[..., None] + np.array([2.0, 3.5, 5.0], np.float32)[None, None, :]
     od = _sample(
         disparity,

@@ -331,3 +331,32 @@ def test_a_touching_fruit_in_front_is_left_out_of_the_fruit_behind_it():
     assert fruits[big].disparity_px == pytest.approx(own, abs=2.5)
     assert (masks[big] & front).sum() < 0.05 * front.sum()
     assert any(i != big and (m & front).sum() > 0.7 * front.sum() for i, m in enumerate(masks))
+
+
+def test_the_boundary_is_not_beyond_where_the_surface_behind_the_fruit_starts():
+    """A fruit in front of a leaf of a colour near its own, whose edge to the dark backdrop is the
+    strongest colour step on every ray: the disparity says the leaf starts at the fruit's
+    silhouette, so the boundary is the fruit's (with ``depth_edge_px=inf``, colour alone, the
+    leaf's edge is taken)."""
+    from smallcrop_pipelines.fruitlets.classical import ClassicalParams, _shading_invariant, _trace
+
+    h, w = RIG.height, RIG.width
+    ys, xs = np.mgrid[:h, :w]
+    rho = np.hypot(xs - 300, ys - 170)
+    r_fruit, r_leaf = 14.4, 26.0
+    image = np.full((h, w, 3), 8, np.uint8)
+    image[rho < r_leaf] = (45, 80, 28)  # the leaf
+    image[rho < r_fruit] = (120, 190, 80)  # the fruit, evenly lit
+    disparity = np.full((h, w), RIG.fx * RIG.baseline_m / (Z_M + 0.05), np.float32)
+    disparity[rho < r_leaf] = RIG.fx * RIG.baseline_m / (Z_M + 0.02)
+    disparity[rho < r_fruit] = RIG.fx * RIG.baseline_m / (Z_M - 0.006)
+    feats = _shading_invariant(image)
+    x, y = np.array([300.0]), np.array([170.0])
+    radius = {}
+    for limit in (np.inf, ClassicalParams().depth_edge_px):
+        p = ClassicalParams(depth_edge_px=limit)
+        tr, _ = _trace(feats, disparity, x, y, r_fruit, p, (h, w), RIG.fx)
+        radius[limit] = np.hypot(tr.boundary[0, :, 0] - 300, tr.boundary[0, :, 1] - 170)
+        assert not tr.occluded.any()
+    assert np.median(radius[np.inf]) == pytest.approx(r_leaf, abs=1.0)  # colour alone: the leaf
+    assert np.abs(radius[ClassicalParams().depth_edge_px] - r_fruit).max() < 1.0
