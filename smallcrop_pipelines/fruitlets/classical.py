@@ -382,8 +382,10 @@ def _trace(
     ``mean(outside 3 px) - mean(inside 3 px)`` is largest over ``0.5 r .. 1.9 r`` — and not more
     than ``params.depth_edge_px`` beyond where the disparity along the ray first falls behind the
     fruit's rim — refined to the sub-pixel crossing of the half level between the two means
-    (unbiased for a blurred step edge). ``rays`` picks ray indices out of ``n_rays`` (default all); ``ref`` (N, 3) gives the fruit
-    colours (default: measured). Returns the boundaries and the fruit colours.
+    (unbiased for a blurred step edge). ``rays`` picks ray indices out of ``n_rays`` (default
+    all); ``ref`` (N, 3) gives the fruit colours (default: measured); ``fx`` is the rig's focal
+    length (px: a fruit's disparity span, :func:`_fruit_disparity`, and its rim). Returns the
+    boundaries and the fruit colours.
     """
     h, w = shape
     theta = (np.arange(params.n_rays) if rays is None else np.asarray(rays)) * (2 * np.pi / params.n_rays)
