@@ -1,7 +1,7 @@
 """Classical fruitlet detector benchmark: recall, precision, sizing and speed, without Dagster.
 
 Run ``.venv/bin/python benchmarks/detection.py [--seeds 101,202] [--clusters 6] [--days 2]
-[--compare] [--limit N]``. Per seed it
+[--compare] [--limit N] [--explain] [--growth] [--min-outline-seen F]``. Per seed it
 
 1. simulates a small season (:func:`smallcrop_pipelines.sim.season.simulate_fruitlet_season`,
    1440×1080, one capture per cluster per day; ``--days 2`` gives the thesis' days 1 and 8) and
@@ -10,7 +10,8 @@ Run ``.venv/bin/python benchmarks/detection.py [--seeds 101,202] [--clusters 6] 
 2. per capture runs the in-process chain of the fruitlet pipeline: the left image
    (``ReplayStereoCamera.read``), ``SgbmDisparity().compute`` over the pipeline's fruitlet search range,
    ``detect_tags`` + ``cluster_tag``, :func:`~smallcrop_pipelines.fruitlets.classical.segment_fruitlets`
-   and :func:`~smallcrop_pipelines.fruitlets.sizing.size_detection`, timing the segmentation;
+   and :func:`~smallcrop_pipelines.fruitlets.sizing.size_detection` (``--min-outline-seen``: its
+   ``min_outline_seen``), timing the segmentation;
 3. builds a ``fruitlet_sizes``-like frame and scores it with
    :mod:`smallcrop_pipelines.evaluation.fruitlets` (the matching the real benchmark uses).
 
@@ -18,6 +19,15 @@ Run ``.venv/bin/python benchmarks/detection.py [--seeds 101,202] [--clusters 6] 
 reached in the segmenter (``segment_fruitlets(..., explain=[])``, its
 :data:`~smallcrop_pipelines.fruitlets.classical.EXPLAIN_STAGES`) and the values checked there, and
 counts the misses per stage.
+
+``--growth`` runs Greene's growth model (MFG, abscise percent per day pair) on each season's
+detections as if association and cluster classification were perfect (each matched in-cluster
+truth fruit is its own track; :func:`oracle_growth`), step by step as the fruitlet benchmark's
+abscise budget (:func:`~smallcrop_pipelines.evaluation.fruitlets.abscise_budget`): every
+in-cluster fruit with true sizes (the truth), the detected ones with true sizes, the sized ones
+with true sizes, the sized ones with the detector's sizes. So what detection and sizing alone do to
+the abscise percent is seen without the full Dagster run, and apart from association errors. It
+also prints the error of the growths themselves (:func:`growth_errors`).
 
 ``--compare`` also runs the committed (``git show HEAD:``) version of the classical module on the
 same captures in the same process and prints both rows and the speed ratio. Never develop on
@@ -42,15 +52,18 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from smallcrop_pipelines.evaluation.fruitlets import (  # noqa: E402
+    BUDGET_STEPS,
     _clean_sizes,
     _clean_truth,
     _joined,
+    abscise_budget,
     detection_metrics,
     load_truth,
     match_detections,
     size_errors,
+    vision_growth,
 )
-from smallcrop_pipelines.fruitlets.sizing import size_detection, size_record  # noqa: E402
+from smallcrop_pipelines.fruitlets.sizing import MIN_OUTLINE_SEEN, size_detection, size_record  # noqa: E402
 from smallcrop_pipelines.fruitlets.tags import TagDetection  # noqa: E402
 
 CACHE = Path("/tmp/det_cache")
@@ -145,7 +158,8 @@ def head_module():
     return mod
 
 
-def run(segment, records: list[dict]) -> tuple[pd.DataFrame, list[float]]:
+def run(segment, records: list[dict], **sizing) -> tuple[pd.DataFrame, list[float]]:
+    """Segment and size every record (``sizing``: keywords of ``size_detection``)."""
     rows, times = [], []
     for rec in records:
         t0 = time.perf_counter()
@@ -153,18 +167,19 @@ def run(segment, records: list[dict]) -> tuple[pd.DataFrame, list[float]]:
         times.append(time.perf_counter() - t0)
         for i, f in enumerate(fruits):
             det = f.detection
-            s = size_detection(det, rec["disparity"], rec["rig"])
+            s = size_detection(det, rec["disparity"], rec["rig"], **sizing)
             rows.append(
                 {
                     "day": rec["day"],
                     "capture": rec["capture"],
                     "detection_id": i,
+                    "tag_id": rec["tag"].tag_id,
                     **size_record(det, s),
                     "bump_px": getattr(f, "bump_px", math.nan),
                     "bump_expected_px": getattr(f, "bump_expected_px", math.nan),
                 }
             )
-    cols = ["day", "capture", "detection_id", "in_cluster", "score", "u_px", "v_px", "major_px"]
+    cols = ["day", "capture", "detection_id", "tag_id", "in_cluster", "score", "u_px", "v_px", "major_px"]
     cols += ["minor_px", "disparity_px", "diameter_mm", "bump_px", "bump_expected_px"]
     return pd.DataFrame(rows, columns=cols), times
 
@@ -193,13 +208,118 @@ def score(sizes: pd.DataFrame, truth: pd.DataFrame, baseline_m: float) -> tuple[
         "n_target": det["n_target"],
         "n_det": det["n_detections"],
         "n_in": det["n_in_cluster_detections"],
+        "n_sized": int(err.size),
     }
     return out, joined
 
 
+def oracle_growth(sizes: pd.DataFrame, truth: pd.DataFrame, baseline_m: float) -> pd.DataFrame:
+    """The abscise budget of one season's detections with a perfect associator and classifier.
+
+    Each detection matched to an in-cluster truth fruit is put in that fruit's track, in-cluster;
+    the others (false positives, fruit of other clusters) in none. Returns
+    :func:`~smallcrop_pipelines.evaluation.fruitlets.abscise_budget`'s rows (one per day pair); its
+    ``tracked_*`` steps are then "detected", and its ``vision`` step equals
+    ``tracked_vision_sizes``."""
+    s, t = _clean_sizes(sizes), _clean_truth(truth)
+    joined = _joined(match_detections(s, t, baseline_m=baseline_m), s, t)
+    hit = joined[
+        joined["detection_id"].notna() & joined["fruit_id"].notna() & joined["in_cluster_truth"].eq(True)
+    ]
+    tracks = pd.DataFrame(
+        {
+            "day": hit["day"],
+            "capture": hit["capture"],
+            "detection_id": hit["detection_id"].astype("int64"),
+            "track_id": hit["fruit_id"].astype("int64").astype(str),
+            "in_cluster": True,
+        }
+    )
+    return abscise_budget(joined, tracks, t, vision_growth(s, tracks))
+
+
+def growth_errors(joined: pd.DataFrame) -> np.ndarray:
+    """Per in-cluster truth fruit sized on two days: measured growth − true growth (mm), every pair
+    of days (the noise the growth model sees, apart from which fruit are sized)."""
+    m = joined[joined["in_cluster_truth"].eq(True) & joined["detection_id"].notna()]
+    m = m[np.isfinite(m["diameter_mm_det"].to_numpy(float))]
+    err = (m["diameter_mm_det"] - m["diameter_mm_truth"]).to_numpy(float)
+    by_fruit = pd.Series(err, index=pd.MultiIndex.from_arrays([m["fruit_id"], m["day"]])).unstack()
+    days = sorted(by_fruit.columns)
+    out = [(by_fruit[b] - by_fruit[a]).dropna().to_numpy() for i, a in enumerate(days) for b in days[i + 1 :]]
+    return np.concatenate(out) if out else np.zeros(0)
+
+
+def noise_shift(truth: pd.DataFrame, sigma_mm: float, draws: int = 200, seed: int = 0) -> pd.DataFrame:
+    """Per day pair, how far growth noise alone moves the truth's abscise percent (points): Greene's
+    model on every in-cluster fruit's true growth plus N(0, ``sigma_mm``), mean over ``draws``, less
+    the noiseless percent. Rows ``start_day, end_day, noise_shift``."""
+    from smallcrop_pipelines.growth.model import pair_statistics
+
+    t = _clean_truth(truth)
+    sizes = t[t["in_cluster"]].pivot_table(index="fruit_id", columns="day", values="diameter_mm")
+    days = sorted(sizes.columns)
+    rng = np.random.default_rng(seed)
+
+    def percent(values: np.ndarray) -> float:
+        outlier, _, abscise = pair_statistics(values)
+        return 100.0 * float(abscise[~outlier].mean()) if (~outlier).any() else math.nan
+
+    rows = []
+    for i, a in enumerate(days):
+        for b in days[i + 1 :]:
+            g = (sizes[b] - sizes[a]).dropna().to_numpy(float)
+            if g.size == 0:
+                continue
+            noisy = [percent(g + rng.normal(0.0, sigma_mm, g.size)) for _ in range(draws)]
+            rows.append({"start_day": a, "end_day": b, "noise_shift": float(np.nanmean(noisy)) - percent(g)})
+    return pd.DataFrame(rows, columns=["start_day", "end_day", "noise_shift"])
+
+
+def print_growth(
+    name: str, budgets: list[pd.DataFrame], errors: np.ndarray, truths: dict[int, pd.DataFrame]
+) -> None:
+    """The oracle abscise budget of every season, and its mean over all their day pairs; beside it
+    the shift that growth noise of the measured std alone gives (:func:`noise_shift`)."""
+    steps = BUDGET_STEPS[:4]
+    labels = ("truth", "detected, true sizes", "sized, true sizes", "sized, our sizes")
+    table = pd.concat(budgets, ignore_index=True)
+    sigma = float(np.std(errors, ddof=1)) if errors.size > 1 else math.nan
+    if math.isfinite(sigma):
+        shifts = pd.concat(
+            [noise_shift(t, sigma).assign(seed=k) for k, t in truths.items()], ignore_index=True
+        )
+        table = table.merge(shifts, on=["seed", "start_day", "end_day"], how="left")
+    else:
+        table["noise_shift"] = math.nan
+    print(f"\n[{name}] Greene's model with perfect association and class (abscise percent (n) per day pair):")
+    rows = []
+    for b in table.itertuples(index=False):
+        cells = [f"{getattr(b, f'{k}_ap'):5.1f} ({getattr(b, f'{k}_n'):.0f})" for k in steps]
+        rows.append(
+            [b.seed, f"{str(b.start_day)[5:]}/{str(b.end_day)[5:]}", *cells, f"{b.noise_shift:+5.1f}"]
+        )
+    noise_label = f"noise alone (σ {sigma:.2f} mm)"
+    print(pd.DataFrame(rows, columns=["seed", "days", *labels, noise_label]).to_string(index=False))
+    print(f"[{name}] over {len(table)} day pairs, step − truth in points: mean (mean absolute)")
+    for k, label in zip(steps[1:], labels[1:], strict=True):
+        diff = table[f"{k}_ap"] - table["truth_ap"]
+        print(f"  {label:<22} {diff.mean():+6.2f} ({diff.abs().mean():5.2f})")
+    print(
+        f"  {noise_label:<22} {table['noise_shift'].mean():+6.2f} ({table['noise_shift'].abs().mean():5.2f})"
+    )
+    if errors.size:
+        robust = 1.4826 * float(np.median(np.abs(errors - np.median(errors))))
+        print(
+            f"[{name}] growth error (sized on both days, {errors.size} fruit × day pairs): std "
+            f"{np.std(errors, ddof=1):.3f} mm, robust std {robust:.3f} mm, beyond 0.3 mm "
+            f"{100 * np.mean(np.abs(errors) > 0.3):.1f} %"
+        )
+
+
 HEADER = (
     f"{'version':<8} {'seed':>5} {'caps':>4} {'nT':>4} {'recT':>6} {'recAll':>6} {'prec':>6} {'precIn':>6} "
-    f"{'class':>6} {'MAE':>5} {'bias':>6} {'std':>5} {'nDet':>5} {'ms/cap':>7}"
+    f"{'class':>6} {'MAE':>5} {'bias':>6} {'std':>5} {'sized':>5} {'nDet':>5} {'ms/cap':>7}"
 )
 
 
@@ -207,7 +327,8 @@ def line(name: str, seed: object, n_caps: int, m: dict, ms: float) -> str:
     return (
         f"{name:<8} {seed!s:>5} {n_caps:>4} {m['n_target']:>4} {100 * m['recall_target']:6.1f} "
         f"{100 * m['recall']:6.1f} {100 * m['precision']:6.1f} {100 * m['precision_in']:6.1f} "
-        f"{100 * m['class_acc']:6.1f} {m['mae']:5.2f} {m['bias']:+6.2f} {m['std']:5.2f} {m['n_det']:>5} {ms:7.0f}"
+        f"{100 * m['class_acc']:6.1f} {m['mae']:5.2f} {m['bias']:+6.2f} {m['std']:5.2f} {m['n_sized']:>5} "
+        f"{m['n_det']:>5} {ms:7.0f}"
     )
 
 
@@ -267,6 +388,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--limit", type=int, default=None, help="at most this many captures per seed")
     ap.add_argument("--dump", default=None, help="write the joined match frame (CSV) here")
     ap.add_argument("--explain", action="store_true", help="why each missed target fruit was missed")
+    ap.add_argument(
+        "--min-outline-seen",
+        type=float,
+        default=MIN_OUTLINE_SEEN,
+        help="size only outlines seen at least this much (sizing.MIN_OUTLINE_SEEN)",
+    )
+    ap.add_argument(
+        "--growth", action="store_true", help="the abscise percent with perfect association and class"
+    )
     args = ap.parse_args(argv)
     seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
     if FORBIDDEN & set(seeds):
@@ -280,6 +410,9 @@ def main(argv: list[str] | None = None) -> int:
     all_sizes = {k: [] for k in versions}
     all_truth, all_times = [], {k: [] for k in versions}
     joined_all, explained = [], []
+    budgets: dict[str, list[pd.DataFrame]] = {k: [] for k in versions}
+    growth_err: dict[str, list[np.ndarray]] = {k: [] for k in versions}
+    truths: dict[int, pd.DataFrame] = {}
     baseline = None
     print(HEADER)
     for seed in seeds:
@@ -290,11 +423,15 @@ def main(argv: list[str] | None = None) -> int:
         truth = truth[[(str(d), c) in keep for d, c in zip(truth["day"], truth["capture"], strict=True)]]
         truth = truth.assign(capture=truth["capture"].map(lambda c, s=seed: f"{s}_{c}"))
         all_truth.append(truth)
+        truths[seed] = truth
         baseline = records[0]["rig"].baseline_m
         for name, fn in versions.items():
-            sizes, times = run(fn, records)
+            sizes, times = run(fn, records, min_outline_seen=args.min_outline_seen)
             sizes = sizes.assign(capture=sizes["capture"].map(lambda c, s=seed: f"{s}_{c}"))
             m, joined = score(sizes, truth, baseline)
+            if args.growth:
+                budgets[name].append(oracle_growth(sizes, truth, baseline).assign(seed=seed))
+                growth_err[name].append(growth_errors(joined))
             if name == "new":
                 joined_all.append(joined.assign(seed=seed))
                 if args.explain:
@@ -321,6 +458,9 @@ def main(argv: list[str] | None = None) -> int:
             print(table.to_string(index=False, float_format=lambda v: f"{v:.3g}"))
             print("\nmisses per stage:")
             print(table["stage"].value_counts().to_string())
+    if args.growth:
+        for name in versions:
+            print_growth(name, budgets[name], np.concatenate(growth_err[name]), truths)
     if args.dump:
         pd.concat(joined_all, ignore_index=True).to_csv(args.dump, index=False)
     return 0

@@ -321,3 +321,37 @@ def test_the_abscise_budget_separates_which_fruit_are_sized_from_their_size_erro
     # (a step with no fruit measured on both days has no summary row: NaN)
     assert cut["tracked_truth_sizes_n"] == 1 and np.nan_to_num(cut["sized_truth_sizes_n"]) == 0
     assert np.nan_to_num(cut["tracked_vision_sizes_n"]) == 0
+
+
+def test_the_detection_benchmarks_oracle_growth_tracks_each_matched_cluster_fruit_as_itself():
+    """benchmarks/detection.py --growth: Greene's model as if association and class were perfect."""
+    from benchmarks import detection as bench
+
+    sizes, tracks, truth = _season()
+    oracle = bench.oracle_growth(sizes, truth, B).iloc[0]
+    # in the cluster on both days: fruit 1 and 4 (2 abscised); detected on both days: fruit 1 only
+    # (fruit 4 was missed on day 1); the neighbour (3), classified in-cluster on day 2, is in no track
+    assert oracle["truth_n"] == 2
+    assert oracle["tracked_truth_sizes_n"] == oracle["tracked_vision_sizes_n"] == oracle["vision_n"] == 1
+    # the pipeline's own tracks continue fruit 2 with fruit 4: one more (wrong) growth there
+    assert ev.evaluate(sizes, tracks, truth, baseline_m=B).budget.iloc[0]["vision_n"] == 2
+    # fruit 1 is measured 0.4 mm large on both days: its growth is right
+    s, t = ev._clean_sizes(sizes), ev._clean_truth(truth)
+    joined = ev._joined(ev.match_detections(s, t, baseline_m=B), s, t)
+    assert bench.growth_errors(joined) == pytest.approx([0.0], abs=1e-9)
+
+
+def test_growth_noise_alone_moves_the_abscise_percent_up_and_none_leaves_it():
+    """benchmarks/detection.py --growth: the shift that growth noise alone gives (noise_shift)."""
+    from benchmarks import detection as bench
+
+    # 20 fruit growing 1 mm over the two days, 3 of them slow (0.1 mm): 15 % abscise
+    rows = []
+    for k in range(20):
+        d1 = 5.0 + 0.05 * k
+        rows.append(("2021-05-18", "c000", k, 7, "true", 10.0 * k, 10.0, d1, 1.0))
+        rows.append(("2021-05-21", "c001", k, 7, "true", 10.0 * k, 10.0, d1 + (0.1 if k < 3 else 1.0), 1.0))
+    truth = _truth(rows)
+    assert bench.noise_shift(truth, 0.0)["noise_shift"].tolist() == pytest.approx([0.0])
+    # noise widens the fastest growers' tail (a larger MFG) and pushes normal growers under half of it
+    assert bench.noise_shift(truth, 0.3, draws=50)["noise_shift"].iloc[0] > 5.0
