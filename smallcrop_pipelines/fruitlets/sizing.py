@@ -3,9 +3,9 @@
 ``diameter_mm = minor_axis_px · baseline_m / d · 1000`` with ``d`` the largest disparity in a
 square window at the fruit centre (the fruit's nearest surface; the window keeps one bad
 disparity from deciding), over the detection's own mask pixels only: an occluder in front of
-part of the window must not lend the fruit its depth. With a principal-point offset (``cx_right != cx``) the same formula
-reads ``minor_axis_px · Z / fx`` with ``Z`` the rig's depth of ``d`` (CONTRACTS.md §1), which is
-what is computed.
+part of the window must not lend the fruit its depth. With a principal-point offset
+(``cx_right != cx``) the same formula reads ``minor_axis_px · Z / fx`` with ``Z`` the rig's depth
+of ``d`` (CONTRACTS.md §1), which is what is computed.
 
 The ellipse is ``cv2.fitEllipse`` on the detection's ``fit_points`` (its unoccluded outline)
 when it has them, else on its mask's outer contour. A binary mask's contour runs through the
@@ -43,6 +43,15 @@ day pairs of a season, every outline against ≥ 80 %: 11.3 → 8.0 points on de
 7101 and 7202 (40 clusters × 4 days each), 10.0 → 6.5 on seeds 1101–1303; on Day 4–8 alone
 +7.4 → +10.0 and +13.3 → +0.1 points (``benchmarks/detection.py`` caches these seasons; the
 benchmark season's numbers are in BENCHMARKS.md).
+
+Re-measured 2026-12-18 with the segmenter of then (``benchmarks/detection.py --growth
+--min-outline-seen F``; seeds 1101–1303 at 10 clusters × 4 days and 4404, 5505 at 40 × 4; 1236
+target fruit with a round outline): size-error std 0.27 mm at ≥ 90 % seen, 0.33 at 80–90 %,
+0.33 at 70–80 %, 0.46 at 60–70 %, 0.60 below. The 70–80 % outlines are now as good as the
+80–90 % ones, but a lower threshold did not bring the abscise percent closer (perfect association,
+mean absolute error over the 30 day pairs: 7.6 points at 80 %, 7.9 at 70 %, 7.7 at 65 %, with
+28, 36 and 40 fruit sized on both days per pair): the larger sample helps the pairs 4–7 days
+apart (7.8 → 7.1 → 6.5) and the noise costs the 2-day ones (7.3 → 8.6 → 8.8), so 80 % stays.
 """
 
 from __future__ import annotations
