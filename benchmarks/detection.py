@@ -27,7 +27,8 @@ abscise budget (:func:`~smallcrop_pipelines.evaluation.fruitlets.abscise_budget`
 in-cluster fruit with true sizes (the truth), the detected ones with true sizes, the sized ones
 with true sizes, the sized ones with the detector's sizes. So what detection and sizing alone do to
 the abscise percent is seen without the full Dagster run, and apart from association errors. It
-also prints the error of the growths themselves (:func:`growth_errors`).
+also prints the error of the growths themselves (:func:`growth_errors`) and, per day pair, how
+far Gaussian noise of that std alone moves the truth's abscise percent (:func:`noise_shift`).
 
 ``--compare`` also runs the committed (``git show HEAD:``) version of the classical module on the
 same captures in the same process and prints both rows and the speed ratio. Never develop on
