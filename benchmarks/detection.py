@@ -214,16 +214,15 @@ def score(sizes: pd.DataFrame, truth: pd.DataFrame, baseline_m: float) -> tuple[
     return out, joined
 
 
-def oracle_growth(sizes: pd.DataFrame, truth: pd.DataFrame, baseline_m: float) -> pd.DataFrame:
+def oracle_growth(joined: pd.DataFrame, sizes: pd.DataFrame, truth: pd.DataFrame) -> pd.DataFrame:
     """The abscise budget of one season's detections with a perfect associator and classifier.
 
-    Each detection matched to an in-cluster truth fruit is put in that fruit's track, in-cluster;
-    the others (false positives, fruit of other clusters) in none. Returns
+    ``joined``: the season's matches (:func:`score`'s). Each detection matched to an in-cluster
+    truth fruit is put in that fruit's track, in-cluster; the others (false positives, fruit of
+    other clusters) in none. Returns
     :func:`~smallcrop_pipelines.evaluation.fruitlets.abscise_budget`'s rows (one per day pair); its
     ``tracked_*`` steps are then "detected", and its ``vision`` step equals
     ``tracked_vision_sizes``."""
-    s, t = _clean_sizes(sizes), _clean_truth(truth)
-    joined = _joined(match_detections(s, t, baseline_m=baseline_m), s, t)
     hit = joined[
         joined["detection_id"].notna() & joined["fruit_id"].notna() & joined["in_cluster_truth"].eq(True)
     ]
@@ -236,7 +235,16 @@ def oracle_growth(sizes: pd.DataFrame, truth: pd.DataFrame, baseline_m: float) -
             "in_cluster": True,
         }
     )
-    return abscise_budget(joined, tracks, t, vision_growth(s, tracks))
+    return abscise_budget(joined, tracks, _clean_truth(truth), vision_growth(_clean_sizes(sizes), tracks))
+
+
+def _day_pair_differences(by_fruit: pd.DataFrame):
+    """``(day_a, day_b, values)`` for every pair of the columns (days, earlier first) of a
+    fruit × day table: ``by_fruit[b] − by_fruit[a]`` over the fruit with both."""
+    days = sorted(by_fruit.columns)
+    for i, a in enumerate(days):
+        for b in days[i + 1 :]:
+            yield a, b, (by_fruit[b] - by_fruit[a]).dropna().to_numpy(float)
 
 
 def growth_errors(joined: pd.DataFrame) -> np.ndarray:
@@ -246,8 +254,7 @@ def growth_errors(joined: pd.DataFrame) -> np.ndarray:
     m = m[np.isfinite(m["diameter_mm_det"].to_numpy(float))]
     err = (m["diameter_mm_det"] - m["diameter_mm_truth"]).to_numpy(float)
     by_fruit = pd.Series(err, index=pd.MultiIndex.from_arrays([m["fruit_id"], m["day"]])).unstack()
-    days = sorted(by_fruit.columns)
-    out = [(by_fruit[b] - by_fruit[a]).dropna().to_numpy() for i, a in enumerate(days) for b in days[i + 1 :]]
+    out = [values for _, _, values in _day_pair_differences(by_fruit)]
     return np.concatenate(out) if out else np.zeros(0)
 
 
@@ -259,7 +266,6 @@ def noise_shift(truth: pd.DataFrame, sigma_mm: float, draws: int = 200, seed: in
 
     t = _clean_truth(truth)
     sizes = t[t["in_cluster"]].pivot_table(index="fruit_id", columns="day", values="diameter_mm")
-    days = sorted(sizes.columns)
     rng = np.random.default_rng(seed)
 
     def percent(values: np.ndarray) -> float:
@@ -267,13 +273,11 @@ def noise_shift(truth: pd.DataFrame, sigma_mm: float, draws: int = 200, seed: in
         return 100.0 * float(abscise[~outlier].mean()) if (~outlier).any() else math.nan
 
     rows = []
-    for i, a in enumerate(days):
-        for b in days[i + 1 :]:
-            g = (sizes[b] - sizes[a]).dropna().to_numpy(float)
-            if g.size == 0:
-                continue
-            noisy = [percent(g + rng.normal(0.0, sigma_mm, g.size)) for _ in range(draws)]
-            rows.append({"start_day": a, "end_day": b, "noise_shift": float(np.nanmean(noisy)) - percent(g)})
+    for a, b, g in _day_pair_differences(sizes):
+        if g.size == 0:
+            continue
+        noisy = [percent(g + rng.normal(0.0, sigma_mm, g.size)) for _ in range(draws)]
+        rows.append({"start_day": a, "end_day": b, "noise_shift": float(np.nanmean(noisy)) - percent(g)})
     return pd.DataFrame(rows, columns=["start_day", "end_day", "noise_shift"])
 
 
@@ -431,7 +435,7 @@ def main(argv: list[str] | None = None) -> int:
             sizes = sizes.assign(capture=sizes["capture"].map(lambda c, s=seed: f"{s}_{c}"))
             m, joined = score(sizes, truth, baseline)
             if args.growth:
-                budgets[name].append(oracle_growth(sizes, truth, baseline).assign(seed=seed))
+                budgets[name].append(oracle_growth(joined, sizes, truth).assign(seed=seed))
                 growth_err[name].append(growth_errors(joined))
             if name == "new":
                 joined_all.append(joined.assign(seed=seed))

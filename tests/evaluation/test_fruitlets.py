@@ -328,7 +328,9 @@ def test_the_detection_benchmarks_oracle_growth_tracks_each_matched_cluster_frui
     from benchmarks import detection as bench
 
     sizes, tracks, truth = _season()
-    oracle = bench.oracle_growth(sizes, truth, B).iloc[0]
+    s, t = ev._clean_sizes(sizes), ev._clean_truth(truth)
+    joined = ev._joined(ev.match_detections(s, t, baseline_m=B), s, t)
+    oracle = bench.oracle_growth(joined, sizes, truth).iloc[0]
     # in the cluster on both days: fruit 1 and 4 (2 abscised); detected on both days: fruit 1 only
     # (fruit 4 was missed on day 1); the neighbour (3), classified in-cluster on day 2, is in no track
     assert oracle["truth_n"] == 2
@@ -336,8 +338,6 @@ def test_the_detection_benchmarks_oracle_growth_tracks_each_matched_cluster_frui
     # the pipeline's own tracks continue fruit 2 with fruit 4: one more (wrong) growth there
     assert ev.evaluate(sizes, tracks, truth, baseline_m=B).budget.iloc[0]["vision_n"] == 2
     # fruit 1 is measured 0.4 mm large on both days: its growth is right
-    s, t = ev._clean_sizes(sizes), ev._clean_truth(truth)
-    joined = ev._joined(ev.match_detections(s, t, baseline_m=B), s, t)
     assert bench.growth_errors(joined) == pytest.approx([0.0], abs=1e-9)
 
 
