@@ -31,7 +31,7 @@ from smallcrop_pipelines.assets.metadata import markdown_table, preview, timed
 from smallcrop_pipelines.assets.stereo import _rig_of, disparities, rectified_frames
 from smallcrop_pipelines.errors import InputError
 from smallcrop_pipelines.fruitlets.association import CaptureObservation, build_tracks
-from smallcrop_pipelines.fruitlets.centres import depth_supports, fruit_centres_tag
+from smallcrop_pipelines.fruitlets.centres import depth_supports, fruit_centres_tag, half_window_of
 from smallcrop_pipelines.fruitlets.detections import FruitletDetection, pack, unpack
 from smallcrop_pipelines.fruitlets.sizing import size_detection, size_record
 from smallcrop_pipelines.fruitlets.tags import TagDetection, cluster_tag, detect_tags, tag_pose_from_stereo
@@ -188,7 +188,7 @@ def _day_and_name(frame_attrs: dict) -> tuple[dt.date | None, str]:
 
 @capture_asset(
     group_name=GROUP,
-    code_version="2",
+    code_version="3",
     deps=[fruitlet_masks],
     pool="duckdb_writer",
     kinds={"duckdb"},
@@ -202,8 +202,9 @@ def fruitlet_sizes(context: dg.AssetExecutionContext, arrays: ArrayStoreResource
     share of the outline seen unoccluded: under 0.8 the fruit is not sized), the fruit
     centre in the cluster tag's frame ``x_tag_m, y_tag_m, z_tag_m`` (for association: the median
     3-D point of the mask, :func:`~smallcrop_pipelines.fruitlets.centres.fruit_centre_camera`) and
-    ``depth_support``, the share of the mask with a valid disparity (under 0.5 the associator
-    trusts the centre's image position but not its depth). The
+    ``depth_support``, the share of the mask with a valid disparity, 0 for a sliver no wider than the
+    disparity backend's matching block (under 0.5 the associator trusts the centre's image
+    position but not its depth; :func:`~smallcrop_pipelines.fruitlets.centres.depth_support`). The
     capture's row in ``fruitlet_captures`` says what happened to it. A batch of captures writes
     its rows in one transaction.
     """
@@ -219,7 +220,9 @@ def _sizes(context: dg.AssetExecutionContext, arrays: ArrayStoreResource, key: s
     day, name = _day_and_name(frame_attrs)
     T = packed["T_camera_tag"]
     centres = fruit_centres_tag(detections, disp, rig, T if np.all(np.isfinite(T)) else None)
-    support = depth_supports(detections, disp, rig)
+    # slivers of a mask no wider than the disparity's matching block have no depth of their own
+    backend = arrays.attrs("disparities", key).get("backend")
+    support = depth_supports(detections, disp, rig, half_window_px=half_window_of(backend))
     rows = []
     for i, (det, tag_xyz) in enumerate(zip(detections, centres, strict=True)):
         rows.append(

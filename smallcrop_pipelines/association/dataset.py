@@ -46,10 +46,15 @@ from smallcrop_pipelines.fruitlets.centres import depth_supports, fruit_centres_
 from smallcrop_pipelines.fruitlets.detections import FruitletDetection
 from smallcrop_pipelines.fruitlets.tags import TagDetection, detect_tags, tag_pose_from_stereo
 from smallcrop_pipelines.sim.season import SeasonLevels
-from smallcrop_pipelines.stereo.disparity import FRUITLET_DEPTH_TOLERANCE, FRUITLET_WORKING_DISTANCE_M
+from smallcrop_pipelines.stereo.disparity import (
+    FRUITLET_DEPTH_TOLERANCE,
+    FRUITLET_WORKING_DISTANCE_M,
+    matching_half_window_px,
+)
 
-#: Bumped whenever what a record holds or how it is made changes (invalidates caches).
-DATASET_VERSION = 5
+#: Bumped whenever what a record holds or how it is made changes (invalidates caches; 6: the
+#: depth support of slivers, :func:`~smallcrop_pipelines.fruitlets.centres.depth_support`).
+DATASET_VERSION = 6
 #: Simulator sources whose content is part of a cached season's key (a changed simulator never
 #: reuses a season simulated by an older one).
 _SIM_SOURCES = (
@@ -287,6 +292,12 @@ SGBM_BAND = (FRUITLET_WORKING_DISTANCE_M, FRUITLET_DEPTH_TOLERANCE)
 LEGACY_SGBM_BAND = (0.3, 1.0 / 3.0)
 
 
+def sgbm_downscale_of(rig: StereoRig) -> int:
+    """The factor :func:`sgbm_disparity_of` matches at: 2 at 1440 px width, proportionally less for
+    smaller captures (at least 1)."""
+    return max(1, int(round(2 * rig.width / 1440)))
+
+
 def sgbm_disparity_of(
     left: np.ndarray, right: np.ndarray, rig: StereoRig, band: tuple[float, float] = SGBM_BAND
 ) -> np.ndarray:
@@ -295,7 +306,7 @@ def sgbm_disparity_of(
     from smallcrop_pipelines.stereo.disparity import MIN_TEXTURE_SNR, sgbm_disparity, working_range_px
 
     min_d, num_d = working_range_px(rig, *band)
-    downscale = max(1, int(round(2 * rig.width / 1440)))
+    downscale = sgbm_downscale_of(rig)
     return sgbm_disparity(
         left,
         right,
@@ -372,8 +383,10 @@ def labelled_capture(
     tag = tags[0]
     if source == "sgbm":
         disparity = sgbm_disparity_of(view.left, view.right, rig, sgbm_band)
-    else:
+        half_window = matching_half_window_px(SGBM_BLOCK_SIZE_PX, sgbm_downscale_of(rig))
+    else:  # no matching block carries an occluder's disparity over
         disparity = noisy_disparity(view.depth_m, rig, rng, noise)
+        half_window = 0.0
     T = tag_pose_from_stereo(tag, disparity, rig)
 
     f2 = (rig.width / 1440.0) ** 2
@@ -419,7 +432,7 @@ def labelled_capture(
         image=view.left,
         disparity=disparity,
         rig=rig,
-        depth_support=depth_supports(detections, disparity, rig),
+        depth_support=depth_supports(detections, disparity, rig, half_window_px=half_window),
     )
     return LabelledCapture(
         obs,

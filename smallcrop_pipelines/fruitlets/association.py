@@ -33,8 +33,15 @@ from smallcrop_pipelines.fruitlets.tags import TagDetection
 #: are never matched. Fruitlets of one cluster hang ~1–2 cm apart and move a few mm per day.
 DEFAULT_GATE_M = 0.008
 #: Second stage of the Hungarian baseline (:func:`reprojection_match`): a fruit's centre from one
-#: capture, projected into the other, must land within this many equivalent radii
-#: (``sqrt(area / pi)``) of the other detection's mask centroid. Two radii: a neighbour of the
+#: capture, projected into the other, must land within this many radii of the other detection's
+#: mask centroid — the fruit's radius as its mask shows it
+#: (:attr:`~smallcrop_pipelines.fruitlets.detections.FruitletDetection.radius_px`, the larger of
+#: ``sqrt(area / pi)`` and half the box's longer side; the equivalent radius ``sqrt(area / pi)``
+#: alone until 2026-12-22, which for a fruit mostly hidden is a fraction of its radius while its
+#: centroid lies about a radius off its centre: on the development seasons 300–305 and 302–307,
+#: truth masks, the baseline 98.7 → 99.2 % at the default levels and 85.4 → 86.1 % at the hard
+#: ones, baseline+gnn 99.0 → 99.3 % and 95.3 → 95.8 %, with the rest of that day's changes).
+#: Two radii: a neighbour of the
 #: same size touching the fruit has its centre two radii from the fruit's, so inside that a
 #: projected centre is nearer to this fruit than to any neighbour it does not hide; and the
 #: budget of one fruit between two days fills about that much — its mask centroid leaves the
@@ -70,7 +77,11 @@ REPROJECTION_TOLERANCE = 2.0
 #: detections out of the 3-D stage (so that they meet only in this one) was worse on the
 #: development seeds (233 → 231 of 244 target fruit right at the default setting, 223 → 217 of 262
 #: in the hard one): their centres are often right, and in 3-D they match fruit that moved along
-#: the line of sight, which the silhouette test cannot.
+#: the line of sight, which the silhouette test cannot. They come second there instead: the 3-D
+#: stage pairs two trusted depths first (:func:`hungarian_match`; on the development seasons
+#: 300–305, truth masks, this alone: the baseline 98.2 → 98.4 %, baseline+gnn 98.5 → 98.7 % at
+#: the default levels; 302–307 at the hard ones unchanged, 85.4 and 95.3 %; scratch, 2026-12-22:
+#: a weak centre 2.5 mm from a trusted one had taken it from its partner 2.7 mm away).
 MIN_DEPTH_SUPPORT = 0.5
 #: Last stage of the Hungarian baseline (:func:`ray_match`), for pairs whose depth is weak in both
 #: captures: the two viewing rays (camera centre through the mask centroid, in the tag frame) must
@@ -178,6 +189,11 @@ def hungarian_match(
     then :func:`reprojection_match` and :func:`ray_match` among the detections left
     (``reprojection_tolerance=None``: the first stage alone).
 
+    The first stage matches the pairs whose two depths are trusted (neither
+    :meth:`CaptureObservation.weak_depth`) first, then any pair among the detections those left: a
+    weak centre's depth may be far off along its viewing ray, so its distance to a fruit says less
+    than a trusted pair's, and it must not take a trusted centre from that one's partner.
+
     Args:
         in_cluster_only: match only detections classified as in the tagged cluster (the growth
             model uses only those).
@@ -191,7 +207,13 @@ def hungarian_match(
     if ia.size and ib.size:
         a, b = previous.centres_tag_m[ia], current.centres_tag_m[ib]
         cost = np.linalg.norm(a[:, None, :] - b[None, :, :], axis=2)
-        pairs = _assign(cost, gate_m, ia, ib)
+        # pairs of two trusted depths first, then the rest among the detections they left
+        trusted = ~previous.weak_depth()[ia][:, None] & ~current.weak_depth()[ib][None, :]
+        pairs = _assign(np.where(trusted, cost, np.inf), gate_m, ia, ib)
+        ra = np.array([k for k, i in enumerate(ia) if i not in {p for p, _ in pairs}], dtype=np.int64)
+        rb = np.array([k for k, j in enumerate(ib) if j not in {c for _, c in pairs}], dtype=np.int64)
+        if ra.size and rb.size:
+            pairs += _assign(cost[np.ix_(ra, rb)], gate_m, ia[ra], ib[rb])
     if reprojection_tolerance is not None:
         pairs += reprojection_match(
             previous, current, pairs, tolerance=reprojection_tolerance, in_cluster_only=in_cluster_only
@@ -214,8 +236,8 @@ def reprojection_match(
 
     For detections ``a`` (of ``previous``) and ``b`` where ``a``'s depth is weak
     (:meth:`CaptureObservation.weak_depth`), the cost is ``b``'s tag-frame centre projected into
-    ``previous``'s image: its distance to ``a``'s mask centroid over ``a``'s equivalent radius
-    ``sqrt(area / pi)``; the same with the roles swapped where ``b``'s is weak; the smaller of the
+    ``previous``'s image: its distance to ``a``'s mask centroid over ``a``'s radius
+    (:attr:`~FruitletDetection.radius_px`); the same with the roles swapped where ``b``'s is weak; the smaller of the
     two. Each needs only the *other* detection's centre, so a fruit whose depth is wrong or
     missing in one capture is still paired when it is right in the other. Pairs costing more than
     ``tolerance`` are dropped (:data:`REPROJECTION_TOLERANCE`).
@@ -249,7 +271,7 @@ def ray_match(
 
     Each detection's ray runs from its camera's centre through its mask centroid, in the tag frame
     (the capture's tag pose). The cost of a pair is the rays' closest distance in each detection's
-    radii (``sqrt(area / pi)`` px, taken at the depth of its ray's closest point), the larger of the
+    radii (:attr:`~FruitletDetection.radius_px`, taken at the depth of its ray's closest point), the larger of the
     two; pairs whose closest points are not in front of both cameras, or whose rays are parallel, get
     none. Pairs costing more than ``tolerance`` (:data:`RAY_TOLERANCE`) are dropped.
 
@@ -277,7 +299,7 @@ def ray_match(
 
 def _viewing_rays(obs: CaptureObservation, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The camera centre (3,) in the tag frame, the unit ray (len(rows), 3) through each detection's
-    mask centroid and each one's angular radius (rad; ``sqrt(area / pi) / fx``; NaN for an empty
+    mask centroid and each one's angular radius (rad; ``radius_px / fx``; NaN for an empty
     mask)."""
     T, rig = obs.T_camera_tag, obs.rig
     R, t = T[:3, :3], T[:3, 3]
@@ -312,13 +334,13 @@ def _leftovers(
 
 
 def _centroid_radius(det: FruitletDetection) -> tuple[np.ndarray, float] | None:
-    """A detection's mask centroid (capture px) and equivalent radius ``sqrt(area / pi)`` (px, at
-    least 0.5); None for an empty mask."""
+    """A detection's mask centroid (capture px) and radius (:attr:`~FruitletDetection.radius_px`,
+    px, at least 0.5); None for an empty mask."""
     ys, xs = np.nonzero(det.mask)
     if xs.size == 0:
         return None
     centroid = np.array([xs.mean() + det.origin[0], ys.mean() + det.origin[1]])
-    return centroid, max(float(np.sqrt(xs.size / np.pi)), 0.5)
+    return centroid, max(det.radius_px, 0.5)
 
 
 def _candidates(obs: CaptureObservation, in_cluster_only: bool, need_centre: bool = False) -> np.ndarray:
@@ -339,7 +361,7 @@ def _assign(cost: np.ndarray, gate: float, ia: np.ndarray, ib: np.ndarray) -> li
 
 def _silhouette_distance(obs: CaptureObservation, rows: np.ndarray, points_tag: np.ndarray) -> np.ndarray:
     """(len(rows), len(points)) distance of each tag-frame point, projected into ``obs``'s left
-    image, from each detection's mask centroid, in the detection's equivalent radii (NaN: the
+    image, from each detection's mask centroid, in the detection's radii (NaN: the
     point is unknown or not in front of the camera)."""
     T, rig = obs.T_camera_tag, obs.rig
     cam = np.asarray(points_tag, dtype=np.float64).reshape(-1, 3) @ T[:3, :3].T + T[:3, 3]

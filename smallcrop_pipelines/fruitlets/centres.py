@@ -15,28 +15,48 @@ radius ``r`` seen whole, a point seen at a share ``ρ`` of the disc's radius fro
 that is ``r / √2`` (:data:`SURFACE_TO_CENTRE`). The camera is somewhere else each day, so the
 offset points a different way in the tag frame each day: left in, a 6 mm fruit's centre moves by
 up to 2 × 2.1 mm between two views from opposite sides, a third of the 8 mm association gate.
-The median point is therefore moved ``r / √2`` further along its viewing ray, ``r`` the half of the
-detection box's longer side at the median's depth (a box cut by an occluder or the image border
+The median point is therefore moved ``r / √2`` further along its viewing ray, ``r`` the detection's
+radius (:attr:`~smallcrop_pipelines.fruitlets.detections.FruitletDetection.radius_px`: at least
+half the box's longer side) at the median's depth (a box cut by an occluder or the image border
 gives a shorter ``r``, so a smaller move, never a larger one). On the development seasons
 (scratch comparison, the shipped weights, 8 mm gate) this raised the Hungarian baseline's matching
 score by 0.1–0.4 points in every setting and detector; on the association benchmark's evaluation
 seeds its 3-D stage alone moved by −0.9 to +0.8 points (BENCHMARKS.md, 2026-12-18): within noise.
+
+How far a centre's depth can be trusted is :func:`depth_support`: the share of the mask with a
+valid disparity, and none for a *sliver* — a mask no wider than SGBM's matching block (no pixel
+farther than :func:`~smallcrop_pipelines.stereo.disparity.matching_half_window_px` from its
+border). What is left of a fruit mostly hidden is such a strip beside its occluder, and there every
+block straddles the occluder's edge: the disparity found is the nearer surface's carried over. On
+the development seasons (300–305, the simulator's default levels, truth masks; scratch) one target
+fruit's centre was 72 mm in front of the truth with 65 % of its mask valid — a sliver 5 px wide
+beside a leaf, every disparity on it the leaf's — and it missed its partner on all three other
+days; as weak depth, the association's reprojection stage pairs it. Nine target slivers had 50 %
+or more valid: that one, the others' centres 1–7 mm off (weak depth costs them nothing when the 3-D
+stage pairs them anyway).
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from typing import Any
 
+import cv2
 import numpy as np
 
 from smallcrop_pipelines.capture.rig import StereoRig
 from smallcrop_pipelines.fruitlets.detections import FruitletDetection
+from smallcrop_pipelines.stereo.disparity import matching_half_window_px
 
 #: Fewest valid mask disparities that give a centre (fewer: NaN).
 MIN_CENTRE_POINTS = 5
 #: Median distance of a whole sphere's visible surface in front of its centre, in radii: the
 #: median of ``√(1 − ρ²)`` with ``ρ²`` uniform on [0, 1] (module docstring).
 SURFACE_TO_CENTRE = 2.0**-0.5
+#: :func:`~smallcrop_pipelines.stereo.disparity.matching_half_window_px` of the pipeline's default
+#: SGBM backend (5 px blocks matched at half resolution): the sliver width of :func:`depth_support`
+#: when the disparity's backend does not say otherwise (:func:`half_window_of`).
+DEFAULT_HALF_WINDOW_PX = matching_half_window_px()
 
 
 def fruit_centre_camera(
@@ -45,7 +65,7 @@ def fruit_centre_camera(
     """(3,) float64 camera-frame centre of a detection in metres (OpenCV axes of the rectified left
     camera): the per-axis median of the 3-D points of its mask pixels with a valid disparity,
     moved :data:`SURFACE_TO_CENTRE` radii further along its viewing ray (module docstring; the
-    radius is half the detection box's longer side at the median's depth).
+    radius is the detection's :attr:`~FruitletDetection.radius_px` at the median's depth).
 
     Args:
         det: the detection (mask pixels in the full image's coordinates via its ``origin``).
@@ -63,18 +83,47 @@ def fruit_centre_camera(
     x = (xs - rig.cx) * z / rig.fx
     y = (ys - rig.cy) * z / rig.fy
     surface = np.array([np.median(x), np.median(y), np.median(z)])
-    box = det.box_xyxy
-    radius_m = 0.5 * max(box[2] - box[0], box[3] - box[1]) * surface[2] / rig.fx
+    radius_m = det.radius_px * surface[2] / rig.fx
     return surface + SURFACE_TO_CENTRE * radius_m * surface / np.linalg.norm(surface)
 
 
-def depth_support(det: FruitletDetection, disparity: np.ndarray, rig: StereoRig) -> float:
+def depth_support(
+    det: FruitletDetection,
+    disparity: np.ndarray,
+    rig: StereoRig,
+    *,
+    half_window_px: float = DEFAULT_HALF_WINDOW_PX,
+) -> float:
     """Share (0–1) of a detection's mask pixels with a valid disparity: how well its centre's
     depth is supported (SGBM leaves smooth, untextured fruit mostly invalid, and what is left there
     is often an occluder's disparity carried over; see
-    :data:`~smallcrop_pipelines.fruitlets.association.MIN_DEPTH_SUPPORT`). 0 for an empty mask."""
+    :data:`~smallcrop_pipelines.fruitlets.association.MIN_DEPTH_SUPPORT`). 0 for an empty mask, and
+    for a sliver: a mask with no pixel farther than ``half_window_px`` from its border (half the
+    disparity's matching block, :func:`half_window_of`; 0 turns this off), whose disparity is its
+    occluder's (module docstring)."""
     xs, _, _, area = _valid_mask_pixels(det, disparity, rig)
-    return xs.size / area if area else 0.0
+    if not area or (half_window_px > 0 and inscribed_radius_px(det.mask) <= half_window_px):
+        return 0.0
+    return xs.size / area
+
+
+def inscribed_radius_px(mask: np.ndarray) -> float:
+    """The largest distance (px, Euclidean) from a pixel of ``mask`` to the nearest pixel outside it
+    (0 for an empty mask; the crop's edge counts as outside)."""
+    if not mask.any():
+        return 0.0
+    padded = np.pad(mask.astype(np.uint8), 1)
+    return float(cv2.distanceTransform(padded, cv2.DIST_L2, cv2.DIST_MASK_PRECISE).max())
+
+
+def half_window_of(backend: Mapping[str, Any] | None) -> float:
+    """The sliver width of :func:`depth_support` for a disparity made by ``backend`` (its
+    ``describe()``, as the disparity asset stores it): half its matching block in capture px when
+    it names a ``block_size_px`` (and ``downscale``, default 1), else
+    :data:`DEFAULT_HALF_WINDOW_PX`."""
+    if not backend or backend.get("block_size_px") is None:
+        return DEFAULT_HALF_WINDOW_PX
+    return matching_half_window_px(int(backend["block_size_px"]), int(backend.get("downscale") or 1))
 
 
 def _valid_mask_pixels(
@@ -106,10 +155,17 @@ def camera_to_tag(points_camera: np.ndarray, T_camera_tag: np.ndarray | None) ->
 
 
 def depth_supports(
-    detections: Sequence[FruitletDetection], disparity: np.ndarray, rig: StereoRig
+    detections: Sequence[FruitletDetection],
+    disparity: np.ndarray,
+    rig: StereoRig,
+    *,
+    half_window_px: float = DEFAULT_HALF_WINDOW_PX,
 ) -> np.ndarray:
     """(N,) :func:`depth_support` of every detection."""
-    return np.array([depth_support(d, disparity, rig) for d in detections], dtype=np.float64)
+    return np.array(
+        [depth_support(d, disparity, rig, half_window_px=half_window_px) for d in detections],
+        dtype=np.float64,
+    )
 
 
 def fruit_centres_tag(

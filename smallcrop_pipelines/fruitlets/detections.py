@@ -52,6 +52,19 @@ class FruitletDetection:
         return int(self.mask.sum())
 
     @property
+    def radius_px(self) -> float:
+        """The fruit's radius in px as the mask shows it: the larger of the mask's equivalent radius
+        ``sqrt(area / pi)`` and half the longer side of its box (0 for an empty mask). The two agree
+        for a whole disc; for a fruit partly hidden the box keeps the fruit's extent along the cut
+        (a half disc: the full diameter), while the equivalent radius shrinks with the area seen (a
+        crescent a fifth of the disc: under half the fruit's radius)."""
+        area = self.area_px
+        if area == 0:
+            return 0.0
+        box = self.box_xyxy
+        return max(float(np.sqrt(area / np.pi)), 0.5 * float(max(box[2] - box[0], box[3] - box[1])))
+
+    @property
     def box_xyxy(self) -> np.ndarray:
         """(4,) float box ``x0, y0, x1, y1`` of the mask's pixels (x1, y1 exclusive)."""
         ys, xs = np.nonzero(self.mask)

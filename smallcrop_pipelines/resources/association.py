@@ -78,7 +78,7 @@ class HungarianAssociator(FruitletAssociator):
         gt=0.0,
         description=(
             "Second stage for the fruit the 3-D gate left unmatched: pair them where one's centre, "
-            "projected into the other capture, lies within this many equivalent radii of the other's "
+            "projected into the other capture, lies within this many radii of the other's "
             "mask centroid (1 = inside its silhouette; 2, the default, is where a touching "
             "neighbour's centre lies). For fruit whose stereo depth failed in one capture. null: the "
             "3-D stage alone."
@@ -160,7 +160,7 @@ class AttentionalAssociator(FruitletAssociator):
         default=REPROJECTION_TOLERANCE,
         gt=0.0,
         description=(
-            "The Hungarian baseline's reprojection stage with this tolerance (equivalent radii of the "
+            "The Hungarian baseline's reprojection stage with this tolerance (radii of the "
             "mask; see the hungarian associator): with 'fill' anchors part of them (before the network), "
             "else for what the network leaves. null: the network's (and anchors') pairs alone."
         ),

@@ -285,6 +285,15 @@ def _check_int(name: str, value: object, *, minimum: int | None = None) -> int:
     return int(value)
 
 
+def matching_half_window_px(block_size_px: int = 5, downscale: int = 2) -> float:
+    """Half the side of SGBM's matching block in full-resolution px (:func:`sgbm_disparity`'s
+    ``block_size_px`` matched at ``1 / downscale``; the defaults: 5 px). At a depth edge the
+    nearer surface's disparity is carried about this far over the edge onto the farther one
+    (every block there straddles the edge and the nearer side's texture wins), so a strip of a
+    farther surface no wider than twice this has no disparity of its own."""
+    return 0.5 * block_size_px * downscale
+
+
 def sgbm_disparity(
     left: np.ndarray,
     right: np.ndarray,

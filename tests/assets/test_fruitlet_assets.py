@@ -8,6 +8,7 @@ import pytest
 import yaml
 
 from smallcrop_pipelines.capture.frames import read_image, write_image
+from smallcrop_pipelines.fruitlets.association import MIN_DEPTH_SUPPORT
 from smallcrop_pipelines.runner import run_fruitlets
 from smallcrop_pipelines.sim.apriltag import tag_image
 from smallcrop_pipelines.sim.season import simulate_fruitlet_season
@@ -86,11 +87,12 @@ def test_sizes_are_close_to_the_truth(season):
     # gross error (two touching fruit taken as one) is allowed here, the benchmark measures MAE
     errors = np.abs(errors)
     assert len(errors) >= 3 and np.median(errors) < 0.8 and np.mean(errors < 1.0) >= 0.7
-    # the association's depth support: a share of each mask, and a centre wherever it is positive
+    # the association's depth support: a share of each mask (0 also for a sliver, which keeps its
+    # centre), and a centre wherever the depth is trusted
     support = sizes["depth_support"].to_numpy()
     assert np.all((support >= 0) & (support <= 1)) and np.median(support) > 0.5
     has_centre = np.isfinite(sizes[["x_tag_m", "y_tag_m", "z_tag_m"]].to_numpy()).all(axis=1)
-    assert not has_centre[support == 0].any()
+    assert has_centre[support >= MIN_DEPTH_SUPPORT].all()
 
 
 def test_tracks_link_days_and_a_rerun_changes_nothing(season):

@@ -249,3 +249,58 @@ def test_ray_stage_pairs_a_fruit_whose_depth_failed_in_both_captures():
 def test_depth_support_must_match_the_detections():
     with pytest.raises(ValueError, match="depth_support"):
         _seen(0, "a", [[0, 0, 0]], [1.0, 1.0])
+
+
+def test_3d_stage_pairs_trusted_depths_before_weak_ones():
+    # a weak centre (an occluder's disparity) lands 2.5 mm from fruit 0, whose partner, trusted,
+    # is 2.7 mm away: the trusted pair wins; the weak one still pairs a fruit no trusted pair wants
+    a = _obs(0, "a", [[0, 0, 0], [20, 0, 0]])
+    b = _obs(2, "b", [[2.5, 0, 0], [2.7, 0, 0], [20.5, 0, 0]])
+    b = CaptureObservation(**{**b.__dict__, "depth_support": np.array([0.2, 1.0, 0.2])})
+    assert sorted(hungarian_match(a, b)) == [(0, 1), (1, 2)]
+    trusted = CaptureObservation(**{**b.__dict__, "depth_support": np.ones(3)})
+    assert sorted(hungarian_match(a, trusted)) == [(0, 0), (1, 2)]  # plain minimum distance
+
+
+def test_depth_support_is_zero_for_a_sliver_beside_its_occluder():
+    from smallcrop_pipelines.fruitlets.centres import (
+        DEFAULT_HALF_WINDOW_PX,
+        depth_support,
+        half_window_of,
+        inscribed_radius_px,
+    )
+
+    disparity = np.full((480, 640), 100.0, np.float32)
+    fruit = _disc((320, 240), 20)
+    assert depth_support(fruit, disparity, RIG) == 1.0
+    # what is left of a fruit behind a leaf: a strip 9 px wide, every matching block on it
+    # straddling the leaf's edge
+    strip = np.zeros((480, 640), bool)
+    strip[200:260, 300:309] = True
+    sliver = FruitletDetection.from_full_mask(strip, 0.9, True)
+    assert inscribed_radius_px(sliver.mask) == 5.0 and DEFAULT_HALF_WINDOW_PX == 5.0
+    assert depth_support(sliver, disparity, RIG) == 0.0
+    assert depth_support(sliver, disparity, RIG, half_window_px=0.0) == 1.0  # the rule off
+    # matched at full resolution the block is half as wide: the strip keeps its depth
+    full_res = half_window_of({"name": "sgbm", "block_size_px": 5, "downscale": 1})
+    assert full_res == 2.5 and depth_support(sliver, disparity, RIG, half_window_px=full_res) == 1.0
+    assert half_window_of(None) == half_window_of({"name": "torchscript"}) == DEFAULT_HALF_WINDOW_PX
+    assert inscribed_radius_px(np.zeros((4, 4), bool)) == 0.0
+
+
+def test_reprojection_stage_measures_a_hidden_fruit_in_its_own_radii():
+    # fruit 1 (10 px in radius) is hidden in capture b but for a crescent 3 px wide on its left,
+    # with no depth of its own: its centroid lies ~9 px from the fruit's centre, more than two of
+    # the crescent's equivalent radii but well within two of the fruit's
+    a = _seen(0, "a", [[0, 0, 0], [0.02, 0, 0]], [1.0, 1.0])
+    b = _seen(2, "b", [[0, 0, 0], [0.02, 0, 0]], [1.0, 0.0])
+    u = RIG.fx * 0.02 / 0.25 + RIG.cx
+    crescent = _disc((u, RIG.cy), 10).full_mask((480, 640)) & (np.mgrid[:480, :640][1] < u - 7)
+    dets = [b.detections[0], FruitletDetection.from_full_mask(crescent, 0.9, True)]
+    b = CaptureObservation(
+        **{**b.__dict__, "detections": dets, "centres_tag_m": np.array([[0, 0, 0], [np.nan] * 3])}
+    )
+    ys, xs = np.nonzero(crescent)
+    offset, equivalent = abs(xs.mean() - u), np.sqrt(xs.size / np.pi)
+    assert offset > 2 * equivalent and offset < 2 * dets[1].radius_px
+    assert sorted(hungarian_match(a, b)) == [(0, 0), (1, 1)]

@@ -48,3 +48,14 @@ def test_inconsistent_packing_and_bad_scores_are_refused():
         unpack(packed)
     with pytest.raises(ValueError, match="score"):
         FruitletDetection(np.ones((2, 2), bool), (0, 0), 1.5, True)
+
+
+def test_radius_is_the_fruits_when_part_of_it_is_hidden():
+    whole = FruitletDetection.from_full_mask(_disc((60, 80), 40, 30, 10), 0.9, True)
+    assert abs(whole.radius_px - 10.5) < 0.6  # a disc: its box's half side, its equivalent radius
+    # the left half hidden: the box still spans the diameter vertically
+    half_mask = _disc((60, 80), 40, 30, 10) & (np.mgrid[:60, :80][1] >= 40)
+    half = FruitletDetection.from_full_mask(half_mask, 0.9, True)
+    assert abs(half.radius_px - whole.radius_px) < 0.01
+    assert np.sqrt(half.area_px / np.pi) < 0.75 * half.radius_px
+    assert FruitletDetection(np.zeros((3, 3), bool), (0, 0), 0.5, True).radius_px == 0.0
