@@ -73,6 +73,7 @@ def select_pairs(
     gate_m: float = DEFAULT_GATE_M,
     anchors: Sequence[tuple[int, int]] | None = None,
     anchor_mode: str = "fill",
+    known_centres_only: bool = False,
 ) -> list[tuple[int, int]]:
     """Detection pairs from ``log P̄``: mutual best fruitlet nodes above ``threshold`` kept by
     ``rule`` (:data:`PAIR_RULES`) whose centres, when known, are within ``gate_m`` (``<= 0``: no gate).
@@ -83,6 +84,9 @@ def select_pairs(
         anchor_mode: :data:`ANCHOR_MODES`. ``"fill"``: the anchors, then the network's mutual best
             pairs among the detections no anchor holds. ``"veto"``: the network's pairs except
             those that pair an anchored detection with another than its anchor partner.
+        known_centres_only: drop the network's pairs (not the anchors) in which either centre is
+            unknown — when the Hungarian baseline's later stages, which pair such detections by
+            where they are seen, run too (:meth:`GNNMatcher.pairs`).
     """
     if rule not in PAIR_RULES:
         raise ValueError(f"rule must be one of {PAIR_RULES} (got {rule!r})")
@@ -107,9 +111,12 @@ def select_pairs(
         da, db = int(na.detection[i]), int(nb.detection[j])
         if partner_a.get(da, db) != db or partner_b.get(db, da) != da:
             continue  # contradicts an anchor ("veto"; in "fill" anchored nodes are masked out)
-        if gate_m > 0 and centres_a is not None and centres_b is not None:
+        if centres_a is not None and centres_b is not None:
             ca, cb = np.asarray(centres_a[da]), np.asarray(centres_b[db])
-            if np.all(np.isfinite(ca)) and np.all(np.isfinite(cb)) and np.linalg.norm(ca - cb) > gate_m:
+            known = bool(np.all(np.isfinite(ca)) and np.all(np.isfinite(cb)))
+            if known_centres_only and not known:
+                continue
+            if gate_m > 0 and known and np.linalg.norm(ca - cb) > gate_m:
                 continue
         out.append((da, db))
     return out
@@ -304,7 +311,12 @@ class GNNMatcher:
         ``"veto"``, it pairs what the network left (:attr:`MatchSettings.reprojects_with_anchors`).
         With a reprojection tolerance the baseline's last stage
         (:func:`~smallcrop_pipelines.fruitlets.association.ray_match`: both depths weak) runs
-        last, after the network, on what is still unpaired.
+        last, after the network, on what is still unpaired; and the network then pairs only
+        detections whose centres are known (``known_centres_only`` of :func:`select_pairs`): one
+        without a centre is left to the two stages that pair it by where it is seen — the network
+        had paired such a detection with a neighbour whose own partner was gone (development
+        seasons 300–305, 2026-12-22, baseline+gnn: classical detections 98.8 → 99.4 %, truth masks
+        99.3 % unchanged; 302–307 at the hard levels 95.8 → 96.1 %).
         ``anchor_cache``: a dict in which the anchors are kept per setting (for callers that try
         many settings on one pair).
         """
@@ -324,6 +336,7 @@ class GNNMatcher:
                 gate_m=s.gate_m,
                 anchors=anchors,
                 anchor_mode=s.anchor_mode,
+                known_centres_only=s.reprojection_tolerance is not None,
             )
         if s.reprojection_tolerance is None:
             return pairs

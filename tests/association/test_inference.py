@@ -46,6 +46,13 @@ def test_threshold_and_centre_gate():
     centres_b = np.array([[0.05, 0.0, 0.0], [np.nan, np.nan, np.nan]])
     assert select_pairs(log_p, na, nb, centres_a, centres_b, threshold=0.2) == [(1, 1)]  # 50 mm: gated
     assert select_pairs(log_p, na, nb, centres_a, centres_b, threshold=0.2, gate_m=0) == [(0, 0), (1, 1)]
+    # with the baseline's later stages in play, a detection without a centre is theirs, not the
+    # network's; an anchor without a centre stays
+    assert select_pairs(log_p, na, nb, centres_a, centres_b, threshold=0.2, known_centres_only=True) == []
+    kept = select_pairs(
+        log_p, na, nb, centres_a, centres_b, threshold=0.2, anchors=[(1, 1)], known_centres_only=True
+    )
+    assert kept == [(1, 1)]
     with pytest.raises(ValueError, match="rule must be one of"):
         select_pairs(log_p, na, nb, None, None, threshold=0.2, rule="some")
 
