@@ -210,8 +210,9 @@ def hungarian_match(
         # pairs of two trusted depths first, then the rest among the detections they left
         trusted = ~previous.weak_depth()[ia][:, None] & ~current.weak_depth()[ib][None, :]
         pairs = _assign(np.where(trusted, cost, np.inf), gate_m, ia, ib)
-        ra = np.array([k for k, i in enumerate(ia) if i not in {p for p, _ in pairs}], dtype=np.int64)
-        rb = np.array([k for k, j in enumerate(ib) if j not in {c for _, c in pairs}], dtype=np.int64)
+        used_a, used_b = {p for p, _ in pairs}, {c for _, c in pairs}
+        ra = np.array([k for k, i in enumerate(ia) if i not in used_a], dtype=np.int64)
+        rb = np.array([k for k, j in enumerate(ib) if j not in used_b], dtype=np.int64)
         if ra.size and rb.size:
             pairs += _assign(cost[np.ix_(ra, rb)], gate_m, ia[ra], ib[rb])
     if reprojection_tolerance is not None:
@@ -237,8 +238,8 @@ def reprojection_match(
     For detections ``a`` (of ``previous``) and ``b`` where ``a``'s depth is weak
     (:meth:`CaptureObservation.weak_depth`), the cost is ``b``'s tag-frame centre projected into
     ``previous``'s image: its distance to ``a``'s mask centroid over ``a``'s radius
-    (:attr:`~FruitletDetection.radius_px`); the same with the roles swapped where ``b``'s is weak; the smaller of the
-    two. Each needs only the *other* detection's centre, so a fruit whose depth is wrong or
+    (:attr:`~FruitletDetection.radius_px`); the same with the roles swapped where ``b``'s is weak;
+    the smaller of the two. Each needs only the *other* detection's centre, so a fruit whose depth is wrong or
     missing in one capture is still paired when it is right in the other. Pairs costing more than
     ``tolerance`` are dropped (:data:`REPROJECTION_TOLERANCE`).
 
@@ -271,9 +272,9 @@ def ray_match(
 
     Each detection's ray runs from its camera's centre through its mask centroid, in the tag frame
     (the capture's tag pose). The cost of a pair is the rays' closest distance in each detection's
-    radii (:attr:`~FruitletDetection.radius_px`, taken at the depth of its ray's closest point), the larger of the
-    two; pairs whose closest points are not in front of both cameras, or whose rays are parallel, get
-    none. Pairs costing more than ``tolerance`` (:data:`RAY_TOLERANCE`) are dropped.
+    radii (:attr:`~FruitletDetection.radius_px`, taken at the depth of its ray's closest point), the
+    larger of the two; pairs whose closest points are not in front of both cameras, or whose rays
+    are parallel, get none. Pairs costing more than ``tolerance`` (:data:`RAY_TOLERANCE`) are dropped.
 
     Returns no pairs when either capture lacks its tag pose or its rig.
     """

@@ -29,11 +29,11 @@ farther than :func:`~smallcrop_pipelines.stereo.disparity.matching_half_window_p
 border). What is left of a fruit mostly hidden is such a strip beside its occluder, and there every
 block straddles the occluder's edge: the disparity found is the nearer surface's carried over. On
 the development seasons (300–305, the simulator's default levels, truth masks; scratch) one target
-fruit's centre was 72 mm in front of the truth with 65 % of its mask valid — a sliver 5 px wide
-beside a leaf, every disparity on it the leaf's — and it missed its partner on all three other
-days; as weak depth, the association's reprojection stage pairs it. Nine target slivers had 50 %
-or more valid: that one, the others' centres 1–7 mm off (weak depth costs them nothing when the 3-D
-stage pairs them anyway).
+fruit's centre was 72 mm in front of the truth with 65 % of its mask valid — a sliver beside a
+leaf, none of its pixels more than 5 px from its border, every disparity on it the leaf's — and it
+missed its partner on all three other days; with weak depth the reprojection stage pairs it.
+Nine target slivers had 50 % or more valid: that one, the others' centres 1–7 mm off (weak
+depth costs them nothing when the 3-D stage pairs them anyway).
 """
 
 from __future__ import annotations
