@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
+from functools import cached_property
 
 import numpy as np
 
@@ -51,13 +52,15 @@ class FruitletDetection:
     def area_px(self) -> int:
         return int(self.mask.sum())
 
-    @property
+    @cached_property
     def radius_px(self) -> float:
         """The fruit's radius in px as the mask shows it: the larger of the mask's equivalent radius
         ``sqrt(area / pi)`` and half the longer side of its box (0 for an empty mask). The two agree
         for a whole disc; for a fruit partly hidden the box keeps the fruit's extent along the cut
         (a half disc: the full diameter), while the equivalent radius shrinks with the area seen (a
-        crescent a fifth of the disc: under half the fruit's radius)."""
+        crescent a fifth of the disc: under half the fruit's radius). Computed once per detection
+        (the association's stages ask for it on every pair of captures; the mask is not changed
+        after construction)."""
         area = self.area_px
         if area == 0:
             return 0.0
