@@ -240,6 +240,37 @@ def evaluate_gnn(
     return {rule: {t: _summary(c) for t, c in by_t.items()} for rule, by_t in counts.items()}, ms
 
 
+def time_tracks(matcher, caps, season_of: list[int], settings: dict, repeats: int = 3) -> dict[str, float]:
+    """Milliseconds per pair as the pipeline's ``fruitlet_tracks`` spends them: ``build_tracks``
+    over each cluster's captures with ``matcher.match(**settings)``, the matcher's feature cache
+    emptied before each cluster, so each capture's features are computed once however many pairs
+    it is in (the timing of :func:`evaluate_gnn` computes both captures' for every pair). Each
+    cluster's best of ``repeats`` (the machine is shared); total time over the matcher's calls."""
+    from smallcrop_pipelines.fruitlets.association import build_tracks
+
+    groups: dict[tuple[int, int], list] = {}
+    for k, c in enumerate(caps):
+        groups.setdefault((season_of[k], c.obs.tag_id), []).append(c.obs)
+    total, calls = 0.0, 0
+    for observations in groups.values():
+        best, counted = float("inf"), 0
+        for _ in range(repeats):
+            matcher._nodes.clear()
+            counted = 0
+
+            def match(previous, current):
+                nonlocal counted
+                counted += 1
+                return matcher.match(previous, current, **settings)
+
+            start = time.perf_counter()
+            build_tracks(observations, match)
+            best = min(best, time.perf_counter() - start)
+        total += best
+        calls += counted
+    return {"ms_per_pair": 1000 * total / max(calls, 1), "pairs": calls, "clusters": len(groups)}
+
+
 def evaluate_hungarian(
     caps, pairs, per_pair: list | None = None
 ) -> tuple[dict[str, dict[str, float]], list[float]]:
@@ -388,6 +419,10 @@ def run(args, log) -> dict:
                 matcher.threads = 1
                 entry["models"][name]["ms_median_default_threads"] = statistics.median(ms2["network"])
                 entry["models"][name]["ms_p90_1thread"] = sorted(ms1)[int(0.9 * (len(ms1) - 1))]
+                entry["models"][name]["ms_tracks_1thread"] = {
+                    timed: time_tracks(matcher, caps, season_of, settings)
+                    for timed, settings in TIMED.items()
+                }
             log(f"{setting}, {detector}: {name} done")
         entry["against_hungarian"] = {
             rule: bootstrap_difference(per_pair[rule], per_pair["hungarian"], clusters) for rule in COMPARED
@@ -476,6 +511,10 @@ def format_result(r: dict, threshold: float) -> str:
         "(before the network). *baseline+gnn* (the gnn associator's default): the anchors are the "
         "baseline as the pipeline runs it (8 mm gate, then its reprojection stage), the network pairs "
         f"the detections left within {1000 * FILL_GATE_M:g} mm (`FILL_GATE_M`).",
+        "*ms / pair*: the median over pairs of the best of 3 calls of `match`, the features of both "
+        "captures computed afresh for each pair; *as the pipeline runs it*: `build_tracks` over each "
+        "cluster's captures (each capture matched with the one or two before it), each capture's "
+        "features computed once — total time over the number of pairs matched.",
         "",
         f"### At the default match threshold ({threshold})",
         "",
@@ -492,9 +531,16 @@ def format_result(r: dict, threshold: float) -> str:
         else:
             timing += "; torch's default was 1 thread (one core allowed)"
         both = g.get("ms_baseline_gnn_1thread")
+        tracks = g.get("ms_tracks_1thread", {})
+        if "network" in tracks:
+            timing += f"; {tracks['network']['ms_per_pair']:.1f} as the pipeline runs it"
         row_timing = {DEFAULT_RULE: timing}
         if both:
             row_timing["baseline + gnn"] = f"{both['median']:.1f} (1 thread; p90 {both['p90']:.1f})"
+            if "baseline + gnn" in tracks:
+                row_timing["baseline + gnn"] += (
+                    f"; {tracks['baseline + gnn']['ms_per_pair']:.1f} as the pipeline runs it"
+                )
         for rule in RULES:
             m = g["thresholds"][rule][threshold]
             ms_text = _pct(m["matching_score"])

@@ -186,19 +186,34 @@ class AttentionalPropagation(nn.Module):
         nn.init.zeros_(self.mlp[-1].bias)
 
     def forward(self, x: torch.Tensor, source: torch.Tensor, source_mask: torch.Tensor) -> torch.Tensor:
-        """``x`` (B, N, D) attends to ``source`` (B, S, D) whose real nodes are ``source_mask`` (B, S)."""
+        """``x`` (B, N, D) attends to ``source`` (B, S, D) whose real nodes are ``source_mask`` (B, S).
+
+        Written for few operator calls (a small graph's time is made of them): the projections of
+        one source are one matrix product (``q``, ``k``, ``v`` for self-edges, ``k``, ``v`` for
+        cross-edges), the attention is :func:`torch.nn.functional.scaled_dot_product_attention`
+        with the padding as an additive ``_NEG`` bias, and the MLP is called op by op."""
         b, n, d = x.shape
         s = source.shape[1]
         h, dh = self.heads, d // self.heads
-        q = self.q(x).view(b, n, h, dh).transpose(1, 2)
-        k = self.k(source).view(b, s, h, dh).transpose(1, 2)
-        v = self.v(source).view(b, s, h, dh).transpose(1, 2)
-        logits = q @ k.transpose(-1, -2) / dh**0.5  # (B, H, N, S)
-        logits = logits.masked_fill(~source_mask[:, None, None, :], _NEG)
-        alpha = torch.softmax(logits, dim=-1)
-        message = (alpha @ v).transpose(1, 2).reshape(b, n, d)
+        linear = nn.functional.linear
+        if source is x:
+            weight = torch.cat([self.q.weight, self.k.weight, self.v.weight])
+            bias = torch.cat([self.q.bias, self.k.bias, self.v.bias])
+            q, k, v = linear(x, weight, bias).view(b, n, 3, h, dh).permute(2, 0, 3, 1, 4)
+        else:
+            q = self.q(x).view(b, n, h, dh).transpose(1, 2)
+            weight = torch.cat([self.k.weight, self.v.weight])
+            bias = torch.cat([self.k.bias, self.v.bias])
+            k, v = linear(source, weight, bias).view(b, s, 2, h, dh).permute(2, 0, 3, 1, 4)
+        padding = torch.zeros(b, 1, 1, s, dtype=x.dtype, device=x.device)
+        padding = padding.masked_fill(~source_mask[:, None, None, :], _NEG)
+        message = nn.functional.scaled_dot_product_attention(q, k, v, attn_mask=padding)  # (B, H, N, dh)
+        message = message.transpose(1, 2).reshape(b, n, d)
         message = self.merge(message) * source_mask.any(dim=1).to(x.dtype)[:, None, None]
-        return x + self.mlp(torch.cat([x, message], dim=-1))
+        first, norm, _, last = self.mlp
+        y = linear(torch.cat([x, message], dim=-1), first.weight, first.bias)
+        y = nn.functional.layer_norm(y, norm.normalized_shape, norm.weight, norm.bias, norm.eps)
+        return x + linear(torch.relu(y), last.weight, last.bias)
 
 
 def log_sinkhorn(
@@ -260,7 +275,15 @@ def _numpy_sinkhorn(
     couplings: torch.Tensor, log_mu: torch.Tensor, log_nu: torch.Tensor, iters: int, norm: torch.Tensor
 ) -> torch.Tensor:
     """:func:`log_sinkhorn`'s iterations in numpy, float64, pair by pair (no gradients): on an
-    (M + 1) × (N + 1) matrix numpy's calls cost a fraction of torch's."""
+    (M + 1) × (N + 1) matrix numpy's calls cost a fraction of torch's.
+
+    Each pair iterates on the scalings ``U = exp(u + r)``, ``V = exp(v)`` of the kernel
+    ``K = exp(C - r)``, ``r`` each row's maximum (two matrix-vector products an iteration instead
+    of two log-sum-exps; the same updates in exact arithmetic): every row of ``K`` then has a 1,
+    and every column one too (the dustbin row is ``z`` throughout), so neither a row nor a column
+    of the kernel vanishes however wide the scores spread. Should a scaling still leave float64's
+    range (or a mass be 0 where its row is real), that pair is iterated in the log domain.
+    """
     out = np.empty(tuple(couplings.shape), dtype=np.float64)
     for k, (C, lm, ln, z) in enumerate(
         zip(
@@ -271,30 +294,53 @@ def _numpy_sinkhorn(
             strict=True,
         )
     ):
-        u, v = np.zeros_like(lm), np.zeros_like(ln)
-        for _ in range(iters):
-            M = C + v[None, :]
-            top = M.max(axis=1)
-            u = lm - (top + np.log(np.exp(M - top[:, None]).sum(axis=1)))
-            M = C + u[:, None]
-            top = M.max(axis=0)
-            v = ln - (top + np.log(np.exp(M - top[None, :]).sum(axis=0)))
-        out[k] = C + u[:, None] + v[None, :] - z
+        logs = _scaled_sinkhorn(C, lm, ln, iters)
+        if not np.isfinite(logs).all():
+            logs = _log_domain_sinkhorn(C, lm, ln, iters)
+        out[k] = logs - z
     return torch.from_numpy(out).to(device=couplings.device)
 
 
-def _stack(a: NodeBatch, b: NodeBatch, k: int) -> NodeBatch:
-    """Sides A and B as one batch (A's graphs first), both padded to ``k`` nodes."""
+def _scaled_sinkhorn(C: np.ndarray, lm: np.ndarray, ln: np.ndarray, iters: int) -> np.ndarray:
+    """``C + u + v`` of one pair by iterating on exp-domain scalings (:func:`_numpy_sinkhorn`);
+    NaN where a scaling left float64's range."""
+    r = C.max(axis=1)
+    K = np.exp(C - r[:, None])
+    mu, nu = np.exp(lm), np.exp(ln)
+    Kt = np.ascontiguousarray(K.T)
+    V = np.ones_like(nu)
+    with np.errstate(all="ignore"):
+        for _ in range(iters):
+            U = mu / (K @ V)
+            V = nu / (Kt @ U)
+        good = (
+            np.isfinite(U).all() and np.isfinite(V).all() and (U[mu > 0] > 0).all() and (V[nu > 0] > 0).all()
+        )
+        if not good:
+            return np.full_like(C, np.nan)
+        # a padded row or column (mass exp(-1e4) = 0) gets the log domain's "no mass", not -inf
+        lu = np.maximum(np.log(U), _NEG) - r
+        lv = np.maximum(np.log(V), _NEG)
+    return C + lu[:, None] + lv[None, :]
 
-    def pad(t: torch.Tensor) -> torch.Tensor:
-        extra = k - t.shape[1]
-        if extra == 0:
-            return t
-        return torch.cat([t, t.new_zeros((t.shape[0], extra, *t.shape[2:]))], dim=1)
 
-    return NodeBatch(
-        *(torch.cat([pad(getattr(a, f.name)), pad(getattr(b, f.name))]) for f in fields(NodeBatch))
-    )
+def _log_domain_sinkhorn(C: np.ndarray, lm: np.ndarray, ln: np.ndarray, iters: int) -> np.ndarray:
+    """``C + u + v`` of one pair by log-sum-exp iterations (the fallback of :func:`_numpy_sinkhorn`)."""
+    u, v = np.zeros_like(lm), np.zeros_like(ln)
+    for _ in range(iters):
+        M = C + v[None, :]
+        top = M.max(axis=1)
+        u = lm - (top + np.log(np.exp(M - top[:, None]).sum(axis=1)))
+        M = C + u[:, None]
+        top = M.max(axis=0)
+        v = ln - (top + np.log(np.exp(M - top[None, :]).sum(axis=0)))
+    return C + u[:, None] + v[None, :]
+
+
+def _real_nodes(t: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """The real nodes of a (B, N, ...) field as (R, ...), in row-major order (a view when there is
+    no padding)."""
+    return t.flatten(0, 1) if bool(mask.all()) else t[mask]
 
 
 class AttentionalAssociationNet(nn.Module):
@@ -339,34 +385,41 @@ class AttentionalAssociationNet(nn.Module):
         prior = self.prior_bias + softplus(self.prior_gain) * torch.exp(-softplus(self.prior_weight) * d2)
         return torch.where(valid, prior, torch.zeros_like(prior))
 
-    def encode(self, nodes: NodeBatch) -> torch.Tensor:
-        """Initial node features ``x0`` (B, N, D) of eq. 5.2 (padded nodes are zeros)."""
+    def encode(self, a: NodeBatch, b: NodeBatch, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Initial node features ``x0`` of eq. 5.2 for both sides as one batch, A's graphs first,
+        padded to ``k`` nodes: (2B, k, D) (padded nodes are zeros), and its (2B, k) mask.
+
+        The encoders see every real node of both sides in one call each (a node's features do not
+        depend on its graph); padding is never built for the crops."""
         cfg = self.config
-        b, n = nodes.shape
-        out = torch.zeros(b, n, cfg.dim, device=nodes.mask.device, dtype=nodes.visual.dtype)
-        idx = nodes.mask
-        if not bool(idx.any()):
-            return out
-        positional = nodes.positional[idx]
+        nb_, m, n = a.mask.shape[0], a.mask.shape[1], b.mask.shape[1]
+        mask = torch.zeros(2 * nb_, k, dtype=torch.bool, device=a.mask.device)
+        mask[:nb_, :m], mask[nb_:, :n] = a.mask, b.mask
+        out = torch.zeros(2 * nb_, k, cfg.dim, device=a.mask.device, dtype=a.visual.dtype)
+        if not bool(mask.any()):
+            return out, mask
+
+        def real(name: str) -> torch.Tensor:
+            return torch.cat([_real_nodes(getattr(a, name), a.mask), _real_nodes(getattr(b, name), b.mask)])
+
+        positional = real("positional")
         if cfg.simple_positional:
             positional = torch.cat([torch.zeros_like(positional[:, :2]), positional[:, 2:]], dim=1)
-        feat = self.denc(nodes.visual[idx]) + self.penc(positional)
+        feat = self.denc(real("visual")) + self.penc(positional)
         if self.cenc is not None:
-            feat = feat + self.cenc(nodes.centre[idx])
-        score = nodes.score[idx] if cfg.use_score else torch.zeros_like(nodes.score[idx])
-        tag = nodes.tag[idx] if cfg.use_tag_flag else torch.zeros_like(nodes.tag[idx])
-        out[idx] = torch.cat([feat, score[:, None], tag[:, None]], dim=1)
-        return out
+            feat = feat + self.cenc(real("centre"))
+        score, tag = real("score"), real("tag")
+        score = score if cfg.use_score else torch.zeros_like(score)
+        tag = tag if cfg.use_tag_flag else torch.zeros_like(tag)
+        out[mask] = torch.cat([feat, score[:, None], tag[:, None]], dim=1)
+        return out, mask
 
     def forward(self, a: NodeBatch, b: NodeBatch) -> torch.Tensor:
         """``log P̄`` (B, M + 1, N + 1) of each pair of the batch (eq. 5.4–5.10)."""
         # both sides run as one batch of 2B graphs padded to the larger node count: the same
         # arithmetic as side by side, half the operator calls (what a small graph's time is made of)
         nb_, m, n = a.mask.shape[0], a.mask.shape[1], b.mask.shape[1]
-        k = max(m, n)
-        both = _stack(a, b, k)
-        x = self.encode(both)
-        mask = both.mask
+        x, mask = self.encode(a, b, max(m, n))
         swap_mask = torch.cat([mask[nb_:], mask[:nb_]])
         for i, layer in enumerate(self.gnn):
             if i % 2 == 0:  # self-edges

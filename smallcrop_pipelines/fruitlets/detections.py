@@ -67,27 +67,39 @@ class FruitletDetection:
         box = self.box_xyxy
         return max(float(np.sqrt(area / np.pi)), 0.5 * float(max(box[2] - box[0], box[3] - box[1])))
 
-    @property
+    @cached_property
     def box_xyxy(self) -> np.ndarray:
-        """(4,) float box ``x0, y0, x1, y1`` of the mask's pixels (x1, y1 exclusive)."""
+        """(4,) float box ``x0, y0, x1, y1`` of the mask's pixels (x1, y1 exclusive); read-only,
+        computed once per detection (the association's features and stages ask for it often)."""
         ys, xs = np.nonzero(self.mask)
-        if xs.size == 0:
-            x0, y0 = self.origin
-            return np.array([x0, y0, x0, y0], dtype=np.float64)
         x0, y0 = self.origin
-        return np.array(
-            [x0 + xs.min(), y0 + ys.min(), x0 + xs.max() + 1, y0 + ys.max() + 1], dtype=np.float64
-        )
+        if xs.size == 0:
+            box = np.array([x0, y0, x0, y0], dtype=np.float64)
+        else:
+            box = np.array(
+                [x0 + xs.min(), y0 + ys.min(), x0 + xs.max() + 1, y0 + ys.max() + 1], dtype=np.float64
+            )
+        box.setflags(write=False)
+        return box
 
     def shifted(self, dx: int, dy: int) -> FruitletDetection:
-        """The same detection in pixels shifted by (dx, dy) (e.g. into a crop: minus its top-left)."""
-        return replace(
+        """The same detection in pixels shifted by (dx, dy) (e.g. into a crop: minus its top-left);
+        a box and radius already computed come along (shifted; the radius does not change)."""
+        out = replace(
             self,
             origin=(int(self.origin[0]) + int(dx), int(self.origin[1]) + int(dy)),
             fit_points=None
             if self.fit_points is None
             else self.fit_points + np.array([dx, dy], dtype=np.float64),
         )
+        known = self.__dict__
+        if "box_xyxy" in known:
+            box = known["box_xyxy"] + np.array([dx, dy, dx, dy], dtype=np.float64)
+            box.setflags(write=False)
+            out.__dict__["box_xyxy"] = box
+        if "radius_px" in known:
+            out.__dict__["radius_px"] = known["radius_px"]
+        return out
 
     def full_mask(self, shape: tuple[int, int]) -> np.ndarray:
         """(H, W) bool mask in the whole image (parts outside the image are cut)."""

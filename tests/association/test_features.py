@@ -111,3 +111,61 @@ def test_a_cropped_observation_without_its_rig_is_refused():
     )
     with pytest.raises(ValueError, match="needs the rig"):
         observation_nodes(crop, config=GNNConfig())
+
+
+@pytest.mark.parametrize("n", [*range(1, 12), 4095, 4096])
+def test_the_box_median_is_numpys(n):
+    from smallcrop_pipelines.association.features import _median
+
+    rng = np.random.default_rng(n)
+    for dtype in (np.float32, np.float64):
+        values = (rng.standard_normal(n) * 7).astype(dtype)
+        if n > 4:
+            values[:3] = values[3]  # ties at any place
+        assert _median(values) == float(np.median(values))
+
+
+def test_positional_channels_follow_their_definition():
+    """Channel 0: the disparity relative to the tag's, invalid pixels filled with the box's median of
+    the valid ones; channels 2, 3: each sample point's position in the tag frame (4 tag sides)."""
+    from smallcrop_pipelines.association.features import (
+        DISPARITY_GAIN,
+        POSITION_UNIT_SIDES,
+        _affine,
+        reference_disparity,
+    )
+
+    obs = _capture(640, 480, False)
+    obs.disparity[:, : obs.detections[1].origin[0] + 8] = 41.0  # the first box wholly valid
+    nodes = observation_nodes(obs, config=GNNConfig())
+    P = nodes.positional.shape[-1]
+    d_ref = reference_disparity(obs.disparity, obs.tag, obs.detections)
+    tag = obs.tag
+    ex = (tag.corners_px[1] + tag.corners_px[2]) - (tag.corners_px[0] + tag.corners_px[3])
+    ex /= np.linalg.norm(ex)
+    ey = np.array([-ex[1], ex[0]])
+    filled = 0
+    for k, det in enumerate(obs.detections):
+        box = det.box_xyxy
+        channel = nodes.positional[1 + k]  # node 0 is the tag
+        sampled = cv2.warpAffine(
+            obs.disparity,
+            _affine(box, P),
+            (P, P),
+            flags=cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=np.nan,
+        )
+        rel = (sampled / d_ref - 1.0) * DISPARITY_GAIN
+        ok = np.isfinite(rel)
+        assert np.allclose(channel[0][ok], np.clip(rel[ok], -5, 5), atol=1e-6)
+        if not ok.all():
+            filled += 1
+            assert np.allclose(channel[0][~ok], np.median(rel[ok]), atol=1e-6)
+        i, j = 17, 40  # one sample point: row i, column j
+        x = box[0] + (j + 0.5) / P * (box[2] - box[0]) - 0.5
+        y = box[1] + (i + 0.5) / P * (box[3] - box[1]) - 0.5
+        offset = np.array([x, y]) - tag.center_px
+        unit = tag.side_px * POSITION_UNIT_SIDES
+        assert np.allclose(channel[2:, i, j], [offset @ ex / unit, offset @ ey / unit], atol=1e-5)
+    assert 0 < filled < len(obs.detections)  # boxes with and without invalid pixels

@@ -251,3 +251,33 @@ def test_a_config_without_centre_prior_loads_with_the_prior_off(tmp_path):
     assert loaded.config.centre_prior is False
     with pytest.raises(ValueError, match="unknown GNNConfig"):
         GNNConfig.from_dict({**old, "centre_priors": True})
+
+
+def test_scaled_sinkhorn_is_the_log_domain_one_and_falls_back_to_it(monkeypatch):
+    """The exp-domain scalings (inference) against the log-sum-exp iterations on scores that spread
+    over thousands (a row and a column far below the rest, masked entries); a pair whose scalings
+    leave float64's range is iterated in the log domain."""
+    from smallcrop_pipelines.association import gnn
+
+    rng = np.random.default_rng(5)
+    C = rng.normal(size=(6, 8)) * 300.0
+    C[0, :] -= 2500.0
+    C[:, 2] -= 2500.0
+    C[rng.random(C.shape) < 0.2] = -1.0e4
+    C[-1, :] = C[:, -1] = 0.4  # the dustbins
+    lm = np.log(np.r_[np.full(5, 1 / 12), 7 / 12])
+    ln = np.log(np.r_[np.full(7, 1 / 12), 5 / 12])
+    scaled = gnn._scaled_sinkhorn(C, lm, ln, 50)
+    logs = gnn._log_domain_sinkhorn(C, lm, ln, 50)
+    assert np.isfinite(scaled).all()
+    assert np.allclose(np.exp(scaled), np.exp(logs), atol=1e-9)
+    big = np.exp(logs) > 1e-6
+    assert np.allclose(scaled[big], logs[big], atol=1e-6)
+
+    calls = []
+    monkeypatch.setattr(
+        gnn, "_scaled_sinkhorn", lambda C, lm, ln, it: calls.append(1) or np.full_like(C, np.nan)
+    )
+    s = torch.randn(1, 3, 4, dtype=torch.float64)
+    fallback = log_sinkhorn(s, torch.tensor(0.5), 50, in_numpy=True)
+    assert calls and torch.allclose(fallback, log_sinkhorn(s, torch.tensor(0.5), 50), atol=1e-9)

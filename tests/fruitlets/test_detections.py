@@ -59,3 +59,15 @@ def test_radius_is_the_fruits_when_part_of_it_is_hidden():
     assert abs(half.radius_px - whole.radius_px) < 0.01
     assert np.sqrt(half.area_px / np.pi) < 0.75 * half.radius_px
     assert FruitletDetection(np.zeros((3, 3), bool), (0, 0), 0.5, True).radius_px == 0.0
+
+
+def test_the_box_is_computed_once_and_follows_a_shift():
+    det = FruitletDetection.from_full_mask(_disc((50, 50), 25, 20, 4), score=0.5, in_cluster=True)
+    box = det.box_xyxy
+    assert det.box_xyxy is box and not box.flags.writeable  # cached, and nobody changes it
+    radius = det.radius_px
+    moved = det.shifted(-5, 7)
+    assert moved.box_xyxy.tolist() == [16, 23, 25, 32] and not moved.box_xyxy.flags.writeable
+    assert moved.radius_px == radius
+    fresh = FruitletDetection(moved.mask, moved.origin, moved.score, moved.in_cluster)  # no cache
+    assert fresh.box_xyxy.tolist() == moved.box_xyxy.tolist() and fresh.radius_px == radius
