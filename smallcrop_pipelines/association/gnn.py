@@ -313,10 +313,9 @@ def _scaled_sinkhorn(C: np.ndarray, lm: np.ndarray, ln: np.ndarray, iters: int) 
         for _ in range(iters):
             U = mu / (K @ V)
             V = nu / (Kt @ U)
-        good = (
-            np.isfinite(U).all() and np.isfinite(V).all() and (U[mu > 0] > 0).all() and (V[nu > 0] > 0).all()
-        )
-        if not good:
+        # a vanished scaling where the mass is real (NaN compares False too); an infinite one
+        # makes the result non-finite, which the caller checks
+        if not ((U[mu > 0] > 0).all() and (V[nu > 0] > 0).all()):
             return np.full_like(C, np.nan)
         # a padded row or column (mass exp(-1e4) = 0) gets the log domain's "no mass", not -inf
         lu = np.maximum(np.log(U), _NEG) - r
@@ -337,10 +336,10 @@ def _log_domain_sinkhorn(C: np.ndarray, lm: np.ndarray, ln: np.ndarray, iters: i
     return C + u[:, None] + v[None, :]
 
 
-def _real_nodes(t: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """The real nodes of a (B, N, ...) field as (R, ...), in row-major order (a view when there is
-    no padding)."""
-    return t.flatten(0, 1) if bool(mask.all()) else t[mask]
+def _real_nodes(t: torch.Tensor, padding: torch.Tensor | None) -> torch.Tensor:
+    """The real nodes of a (B, N, ...) field as (R, ...), in row-major order: ``padding`` is the
+    (B, N) mask of real nodes, or None where every node is real (then a view)."""
+    return t.flatten(0, 1) if padding is None else t[padding]
 
 
 class AttentionalAssociationNet(nn.Module):
@@ -399,8 +398,11 @@ class AttentionalAssociationNet(nn.Module):
         if not bool(mask.any()):
             return out, mask
 
+        pad_a = None if bool(a.mask.all()) else a.mask
+        pad_b = None if bool(b.mask.all()) else b.mask
+
         def real(name: str) -> torch.Tensor:
-            return torch.cat([_real_nodes(getattr(a, name), a.mask), _real_nodes(getattr(b, name), b.mask)])
+            return torch.cat([_real_nodes(getattr(a, name), pad_a), _real_nodes(getattr(b, name), pad_b)])
 
         positional = real("positional")
         if cfg.simple_positional:
