@@ -23,7 +23,6 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.optimize import linear_sum_assignment
 
 from smallcrop_pipelines.capture.rig import StereoRig
 from smallcrop_pipelines.fruitlets.detections import FruitletDetection
@@ -355,6 +354,8 @@ def _candidates(obs: CaptureObservation, in_cluster_only: bool, need_centre: boo
 
 def _assign(cost: np.ndarray, gate: float, ia: np.ndarray, ib: np.ndarray) -> list[tuple[int, int]]:
     """Minimum-cost one-to-one pairs of ``cost`` (rows ``ia``, columns ``ib``) within ``gate``."""
+    from scipy.optimize import linear_sum_assignment  # imported here: ~0.6 s, only the season needs it
+
     big = 1e6
     rows, cols = linear_sum_assignment(np.where(cost <= gate, cost, big))
     return [(int(ia[r]), int(ib[c])) for r, c in zip(rows, cols, strict=True) if cost[r, c] <= gate]

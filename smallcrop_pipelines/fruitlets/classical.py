@@ -183,8 +183,11 @@ class ClassicalFruit:
 BRIGHTNESS_WEIGHT = 4.0
 
 
-def _shading_invariant(image: np.ndarray) -> np.ndarray:
-    """(H, W, 3) float32 features whose step at an outline does not depend on shading.
+def _shading_invariant(image: np.ndarray, disparity: np.ndarray) -> np.ndarray:
+    """(H, W, 4) float32: three features whose step at an outline does not depend on shading, and
+    the disparity (channel 3: the boundary search samples both at the same points, and one
+    ``cv2.remap`` of four channels costs ~0.6 of a three- and a one-channel one; bilinear
+    interpolation treats every channel alone, so the samples are the same).
 
     A matte fruit lit by a flash beside the lens darkens steadily towards its limb, so a
     brightness edge lies well inside the silhouette. Its chromaticity (r, g of normalised RGB)
@@ -195,13 +198,16 @@ def _shading_invariant(image: np.ndarray) -> np.ndarray:
     """
     rgb = cv2.GaussianBlur(image.astype(np.float32), (0, 0), 1.0)
     # r, g and r + g + b + 30 DN in one pass (+ 30 DN: chromaticity of near-black pixels is noise)
+    # (a three-row matrix: OpenCV computes a four-row one differently, to the last bit)
     m = np.array([[1, 0, 0, 0], [0, 1, 0, 0], [1, 1, 1, 30]], np.float32)
-    out = cv2.transform(rgb, m)
-    total = out[..., 2].copy()
+    rgt = cv2.transform(rgb, m)
+    total = rgt[..., 2]
     inv = np.float32(100.0) / total
-    out[..., 0] *= inv
-    out[..., 1] *= inv
+    out = np.empty((*total.shape, 4), np.float32)
+    np.multiply(rgt[..., 0], inv, out=out[..., 0])
+    np.multiply(rgt[..., 1], inv, out=out[..., 1])
     out[..., 2] = cv2.log(total * np.float32(1.0 / 30.0)).reshape(total.shape) * np.float32(BRIGHTNESS_WEIGHT)
+    out[..., 3] = disparity
     return out
 
 
@@ -274,7 +280,7 @@ _REMAP_WIDTH = 4096
 
 
 def _sample(img: np.ndarray, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
-    """Bilinear samples of ``img`` at any-shaped ``xs, ys`` (NaN outside the image)."""
+    """Bilinear samples of ``img`` at any-shaped ``xs, ys`` (NaN outside the image, in every channel)."""
     shape = xs.shape
     n = xs.size
     rows = max(1, -(-n // _REMAP_WIDTH))
@@ -283,7 +289,7 @@ def _sample(img: np.ndarray, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
     my = np.zeros(rows * width, np.float32)
     mx[:n], my[:n] = xs.ravel(), ys.ravel()
     out = cv2.remap(
-        img, mx.reshape(rows, width), my.reshape(rows, width), cv2.INTER_LINEAR, borderValue=np.nan
+        img, mx.reshape(rows, width), my.reshape(rows, width), cv2.INTER_LINEAR, borderValue=(np.nan,) * 4
     )
     channels = () if img.ndim == 2 else (img.shape[2],)
     return out.reshape(rows * width, *channels)[:n].reshape(*shape, *channels)
@@ -294,7 +300,7 @@ def _fit_ellipse(points: np.ndarray) -> tuple | None:
         return None
     e = cv2.fitEllipse(points.astype(np.float32).reshape(-1, 1, 2))
     (cx, cy), (a, b), _ = e
-    if not (np.isfinite([cx, cy, a, b]).all() and min(a, b) > 1.0):
+    if not (math.isfinite(cx + cy + a + b) and min(a, b) > 1.0):
         return None
     return e
 
@@ -372,6 +378,22 @@ def _fruit_disparity(inner_d: np.ndarray, r: float, fx: float, margin_px: float)
     return np.where(k > 0, below, np.nan)
 
 
+def _median_of_finite(values: np.ndarray, finite: np.ndarray) -> np.ndarray:
+    """Per row and channel, the median over axis 1 of ``values`` (N, M, C) where ``finite`` (N, M)
+    holds (NaN for a row without any): ``np.nanmedian`` of the masked values, to the bit (the
+    middle one, or the float mean of the middle two), by one sort with the others put last."""
+    k = finite.sum(axis=1)  # (N,)
+    srt = np.sort(np.where(finite[..., None], values, np.inf), axis=1)
+    rows = np.arange(len(values))[:, None]
+    channels = np.arange(values.shape[2])[None, :]
+    lo = np.maximum(k - 1, 0) // 2
+    hi = k // 2
+    a = srt[rows, lo[:, None], channels]
+    b = srt[rows, hi[:, None], channels]
+    mid = np.where((k % 2 == 1)[:, None], a, (a + b) / values.dtype.type(2))
+    return np.where((k > 0)[:, None], mid, np.nan).astype(values.dtype)
+
+
 def _trace(
     features, disparity, xs, ys, r, params, shape, fx, rays=None, ref=None, step=None
 ) -> tuple[_Traced, np.ndarray]:
@@ -382,8 +404,10 @@ def _trace(
     ``mean(outside 3 px) - mean(inside 3 px)`` is largest over ``0.5 r .. 1.9 r`` — and not more
     than ``params.depth_edge_px`` beyond where the disparity along the ray first falls behind the
     fruit's rim — refined to the sub-pixel crossing of the half level between the two means
-    (unbiased for a blurred step edge). ``rays`` picks ray indices out of ``n_rays`` (default
-    all); ``ref`` (N, 3) gives the fruit colours (default: measured); ``fx`` is the rig's focal
+    (unbiased for a blurred step edge). ``features`` is :func:`_shading_invariant`'s (H, W, 4)
+    (features and disparity), ``disparity`` the (H, W) disparity alone. ``rays`` picks ray indices
+    out of ``n_rays`` (default all); ``ref`` (N, 3) gives the fruit colours (default: measured);
+    ``fx`` is the rig's focal
     length (px: a fruit's disparity span, :func:`_fruit_disparity`, and its rim). Returns the
     boundaries and the fruit colours.
     """
@@ -397,24 +421,30 @@ def _trace(
     cos, sin = np.cos(theta).astype(np.float32), np.sin(theta).astype(np.float32)
     X = xs.astype(np.float32)[:, None, None] + cos[None, :, None] * t[None, None, :]
     Y = ys.astype(np.float32)[:, None, None] + sin[None, :, None] * t[None, None, :]
-    colours = _sample(features, X, Y)  # (N, n, T, 3)
+    samples = _sample(features, X, Y)  # (N, n, T, 4)
+    colours, ray_d = samples[..., :3], samples[..., 3]  # (N, n, T, 3), (N, n, T)
     if ref is None:
         inner = t <= 0.45 * r
         core = colours[:, :, inner].reshape(N, -1, 3)
         finite = np.isfinite(core).all(axis=2)
         ok = finite.sum(axis=1) >= 8
-        if finite.all():
-            ref = np.median(core, axis=1)
-        else:
-            ref = np.nanmedian(np.where(finite[..., None], core, np.nan), axis=1)
+        ref = np.median(core, axis=1) if finite.all() else _median_of_finite(core, finite)
         ref = np.where(np.isfinite(ref), ref, 0.0).astype(np.float32)
     else:
         ok = np.ones(N, dtype=bool)
-    diff = colours - ref[:, None, None, :]
-    dist = np.sqrt(np.einsum("abcd,abcd->abc", diff, diff))  # (N, n, T) distance to the fruit colour
+    # (N, n, T) distance to the fruit colour, a channel at a time (summed in channel order, as
+    # einsum over the channel axis does; ~4× faster on the strided channels)
+    dist = np.zeros(colours.shape[:3], np.float32)
+    for c in range(3):
+        d = colours[..., c] - ref[:, None, None, c]
+        d *= d
+        dist += d
+    dist = np.sqrt(dist, out=dist)
     dist = np.where(np.isfinite(dist), dist, np.float32(100.0))  # outside the image: far from any colour
     k = int(round(3.0 / step))
-    csum = np.concatenate([np.zeros((N, n, 1), np.float32), np.cumsum(dist, axis=2)], axis=2)
+    csum = np.empty((N, n, T + 1), np.float32)
+    csum[:, :, 0] = 0.0
+    np.cumsum(dist, axis=2, out=csum[:, :, 1:])
     idx = np.arange(k, T - k)  # boundary between samples i-1 and i
     inside = (csum[:, :, idx] - csum[:, :, idx - k]) / k
     outside = (csum[:, :, idx + k] - csum[:, :, idx]) / k
@@ -422,7 +452,6 @@ def _trace(
     allowed = ((t[idx] >= 0.5 * r) & (t[idx] <= 1.9 * r))[None, None, :]
     # disparity along the rays: the fruit's (its nearest point over its inner disc), and where
     # the surface behind it starts
-    ray_d = _sample(disparity, X, Y)  # (N, n, T)
     fruit_d = _fruit_disparity(ray_d[:, :, t <= 0.6 * r].reshape(N, -1), r, fx, params.occluder_margin_px)
     if math.isfinite(params.depth_edge_px):
         # the fruit's rim (its silhouette, at its centre's depth) is r/fx of its nearest point's
@@ -648,7 +677,7 @@ def segment_fruitlets(
     h, w = disparity.shape
     disparity = np.ascontiguousarray(disparity, dtype=np.float32)
     grey = _luminance(image)
-    features = _shading_invariant(image)
+    features = _shading_invariant(image, disparity)
     tmask = tag_mask(tag, (h, w), margin=0.3)
     tag_disp = disparity[tag_mask(tag, (h, w), margin=-0.05) & np.isfinite(disparity)]
     if tag_disp.size:

@@ -24,17 +24,20 @@ import io
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
-from matplotlib import rc_context
-from matplotlib.figure import Figure
-from matplotlib.patches import Patch
-from matplotlib.ticker import MaxNLocator
 
 from smallcrop_pipelines.growth.model import ABSCISE_FRACTION, median_fastest_growth
 from smallcrop_pipelines.report.data import SOURCES, ReportData, kept_growths
 from smallcrop_pipelines.report.tables import abscise_table, cluster_day_means, day_pairs, line_fit
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+
+# matplotlib is imported where a figure is drawn, not with this module: it costs ~1.2 s, and
+# every process that imports the Dagster definitions (each batch worker) imports this module
 
 DPI = 100
 COLOURS = {"vision": "#1f77b4", "caliper": "#9467bd"}  # orange and green mark the MFG lines
@@ -86,7 +89,16 @@ def render_png(figure: Figure) -> bytes:
 
 
 def _new_figure(width: float, height: float) -> Figure:
+    from matplotlib.figure import Figure
+
     return Figure(figsize=(width, height), dpi=DPI, layout="constrained")
+
+
+def _styled():
+    """``matplotlib.rc_context`` with the report's :data:`STYLE`."""
+    from matplotlib import rc_context
+
+    return rc_context(STYLE)
 
 
 def _day_label(day) -> str:
@@ -110,9 +122,11 @@ def size_distribution_figure(data: ReportData) -> ReportFigure:
         return ReportFigure(
             "sizes", title, caption, note="No data: no in-cluster fruitlet sizes and no caliper readings."
         )
+    from matplotlib.patches import Patch
+
     days = data.days
     width = 0.8 / len(present)
-    with rc_context(STYLE):
+    with _styled():
         fig = _new_figure(max(5.0, 1.1 * len(days) + 2.0), 3.6)
         ax = fig.add_subplot()
         for k, source in enumerate(present):
@@ -178,7 +192,7 @@ def measured_vs_reference_figure(data: ReportData) -> ReportFigure:
         return ReportFigure("fit", title, caption, note=f"No data: {reason}.")
     fit = line_fit(pairs["caliper_mm"], pairs["vision_mm"])
     days = sorted(set(pairs["day"]))
-    with rc_context(STYLE):
+    with _styled():
         fig = _new_figure(5.0, 4.4)
         ax = fig.add_subplot()
         cmap = [f"C{i % 10}" for i in range(len(days))]
@@ -235,6 +249,8 @@ def growth_figures(data: ReportData) -> list[ReportFigure]:
         f"(Z-score outliers left out). Green: MFG, the median growth of the fastest-growing 15 %; orange: "
         f"{ABSCISE_FRACTION:.0%} of the MFG — fruitlets growing less are predicted to abscise."
     )
+    from matplotlib.ticker import MaxNLocator
+
     growth, summary = data.fruitlet_growth, data.growth_summary
     kept_all = kept_growths(growth)
     figures: list[ReportFigure] = []
@@ -261,7 +277,7 @@ def growth_figures(data: ReportData) -> list[ReportFigure]:
             lo, hi = lo - 0.5, hi + 0.5
         bins = np.linspace(lo, hi, min(20, max(5, int(math.sqrt(len(values))) + 3)) + 1)
         stats: dict[str, object] = {}
-        with rc_context(STYLE):
+        with _styled():
             fig = _new_figure(4.0 * len(present) + 0.5, 3.2)
             axes = fig.subplots(1, len(present), sharex=True, squeeze=False)[0]
             for ax, source in zip(axes, present, strict=True):
@@ -315,7 +331,7 @@ def abscise_figure(data: ReportData) -> ReportFigure:
     ]
     x = np.arange(len(table))
     width = 0.8 / len(SOURCES)
-    with rc_context(STYLE):
+    with _styled():
         fig = _new_figure(max(5.0, 0.9 * len(table) + 2.0), 3.6)
         ax = fig.add_subplot()
         for k, source in enumerate(SOURCES):

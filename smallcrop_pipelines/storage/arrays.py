@@ -78,6 +78,8 @@ import zarr
 from upath import UPath
 from zarr.codecs import BloscCodec, BloscShuffle
 
+from smallcrop_pipelines.storage import zarr_local
+
 _NAME = re.compile(r"[A-Za-z0-9._-]+\Z")
 _SEP = "~"
 _TMP, _OLD, _DEL = "tmp", "old", "del"
@@ -203,6 +205,21 @@ def _compressor(dtype: np.dtype) -> BloscCodec:
     else:
         shuffle = BloscShuffle.noshuffle
     return BloscCodec(cname="zstd", clevel=1, shuffle=shuffle, typesize=dtype.itemsize)
+
+
+def _write_array_local(folder: str, array: np.ndarray) -> None:
+    """One array written directly (:mod:`~smallcrop_pipelines.storage.zarr_local`) with the
+    codec of :func:`_compressor` and the chunks of :func:`chunk_shape`."""
+    codec = _compressor(array.dtype)
+    zarr_local.write_array(
+        folder,
+        array,
+        chunk_shape(array.shape, array.dtype.itemsize),
+        cname=codec.cname.name,
+        clevel=codec.clevel,
+        shuffle=codec.shuffle.name,
+        pool=_sync_pool(),
+    )
 
 
 def _host() -> str:
@@ -401,6 +418,13 @@ def _ensure_group(store: Any, path: str) -> None:
         zarr.open_group(store, path=path, mode="r")  # made by another process in between: there
 
 
+def _ensure_local_group(folder: str) -> None:
+    """``folder/zarr.json`` of an empty group, when missing (written to a temp name and renamed,
+    so a second writer, another batch worker, at worst replaces it with the same file)."""
+    if not os.path.isfile(os.path.join(folder, _MARKER)):
+        zarr_local.write_group_metadata(folder, {}, temp_suffix=f"{_SEP}{_token()}")
+
+
 class ArrayStore:
     """A Zarr v3 store of numpy arrays, one group per (asset, partition).
 
@@ -512,11 +536,24 @@ class ArrayStore:
         attributes: dict[str, Any],
         token: str,
     ) -> None:
-        """Write a complete group ``<asset>/<name>`` (temp name) with its arrays."""
-        store = self._backend.zarr_store
+        """Write a complete group ``<asset>/<name>`` (temp name) with its arrays (local stores:
+        directly, :mod:`~smallcrop_pipelines.storage.zarr_local`; the group's ``zarr.json`` last)."""
+        b = self._backend
+        meta = {_META_KEY: {"token": token, "arrays": sorted(arrays), "written_at_s": time.time()}}
+        if b.local:
+            _ensure_local_group(b.root)  # root group metadata, if missing
+            _ensure_local_group(b.join(asset))  # asset group metadata, if missing
+            folder = b.join(asset, name)
+            if os.path.lexists(folder):
+                raise FileExistsError(f"{folder}: a temp group of this token exists already")
+            os.makedirs(folder)
+            for array_name, array in arrays.items():
+                _write_array_local(os.path.join(folder, array_name), array)
+            zarr_local.write_group_metadata(folder, {**attributes, **meta})
+            return
+        store = b.zarr_store
         _ensure_group(store, "")  # root group metadata, if missing
         _ensure_group(store, asset)  # asset group metadata, if missing
-        meta = {_META_KEY: {"token": token, "arrays": sorted(arrays), "written_at_s": time.time()}}
         group = zarr.open_group(store, path=f"{asset}/{name}", mode="w-", attributes={**attributes, **meta})
         for array_name, array in arrays.items():
             group.create_array(
@@ -608,7 +645,7 @@ class ArrayStore:
             PartitionNotFoundError: no whole version of the partition.
         """
 
-        def load(group: zarr.Group, names: list[str], token: str | None) -> dict[str, np.ndarray]:
+        def load(group: _Group, names: list[str], token: str | None) -> dict[str, np.ndarray]:
             return {name: self._load_cached(group, asset, token, name) for name in names}
 
         _attrs, arrays = self._open(asset, partition, load)
@@ -623,7 +660,7 @@ class ArrayStore:
         """
         check_name(name, "name")
 
-        def load(group: zarr.Group, names: list[str], token: str | None) -> np.ndarray:
+        def load(group: _Group, names: list[str], token: str | None) -> np.ndarray:
             if name not in names:
                 raise KeyError(f"{self.url}/{asset}/{partition}: no array {name!r} (has {names})")
             return self._load_cached(group, asset, token, name)
@@ -653,16 +690,16 @@ class ArrayStore:
                 )
             index.append(slice(int(lo), int(hi)))
 
-        def load(group: zarr.Group, names: list[str], token: str | None) -> np.ndarray:
+        def load(group: _Group, names: list[str], token: str | None) -> np.ndarray:
             if name not in names:
                 raise KeyError(f"{self.url}/{asset}/{partition}: no array {name!r} (has {names})")
-            array = group[name]
-            if len(index) > array.ndim:
+            ndim = group.ndim(name)
+            if len(index) > ndim:
                 raise ValueError(
-                    f"read_window {asset}/{partition}/{name}: {len(index)} axes for a {array.ndim}-d array"
+                    f"read_window {asset}/{partition}/{name}: {len(index)} axes for a {ndim}-d array"
                 )
             cached = _CACHE.get((self.url, asset, token, name), tuple(index)) if token is not None else None
-            return cached if cached is not None else np.asarray(array[tuple(index)])
+            return cached if cached is not None else _load(group, name, tuple(index))
 
         _attrs, part = self._open(asset, partition, load)
         return part
@@ -696,12 +733,12 @@ class ArrayStore:
                 raise PartitionNotFoundError(f"{self.url}: no partition {partition!r} of asset {asset!r}")
             token = None
             try:
-                group = zarr.open_group(self._backend.zarr_store, path=f"{asset}/{name}", mode="r")
+                group = _Group(self._backend, asset, name)
                 attributes = dict(group.attrs)
                 meta = attributes.pop(_META_KEY, {})
                 token = meta.get("token")
                 # the writer's list, not a listing: no race with a removal, no LIST on object stores
-                names = meta["arrays"] if "arrays" in meta else sorted(group.array_keys())
+                names = meta["arrays"] if "arrays" in meta else group.array_keys()
                 result = load(group, names, token)
             except (KeyError, FileNotFoundError, zarr.errors.BaseZarrError):
                 if token is not None and self._token_of(asset, name) == token:
@@ -713,24 +750,24 @@ class ArrayStore:
             f"{self.url}/{asset}/{partition}: replaced {_READ_ATTEMPTS} times while being read; try again"
         )
 
-    def _load_cached(self, group: zarr.Group, asset: str, token: str | None, name: str) -> np.ndarray:
+    def _load_cached(self, group: _Group, asset: str, token: str | None, name: str) -> np.ndarray:
         """``group[name]`` as numpy, from the process cache when this version was seen before."""
         if token is None:
-            return _load(group[name])
+            return _load(group, name)
         key = (self.url, asset, token, name)
         array = _CACHE.get(key)
         if array is None:
-            array = _load(group[name])
+            array = _load(group, name)
             _CACHE.put(key, array)
         return array
 
     def _token_of(self, asset: str, name: str) -> str | None:
         """The write token of group ``<asset>/<name>`` now, or ``None`` if it is gone."""
         try:
-            group = zarr.open_group(self._backend.zarr_store, path=f"{asset}/{name}", mode="r")
-        except (FileNotFoundError, zarr.errors.BaseZarrError):
+            attributes = _Group(self._backend, asset, name).attrs
+        except (FileNotFoundError, ValueError, zarr.errors.BaseZarrError):
             return None
-        return dict(group.attrs).get(_META_KEY, {}).get("token")
+        return attributes.get(_META_KEY, {}).get("token")
 
     def groups(self) -> Iterator[tuple[str, str]]:
         """Every (asset, partition) with a whole version, sorted."""
@@ -741,9 +778,55 @@ class ArrayStore:
                     yield asset, partition
 
 
-def _load(array: zarr.Array) -> np.ndarray:
-    """The whole array as numpy (0-d arrays too; Zarr keeps dtype and byte order)."""
-    return np.asarray(array[...])
+def _load(group: _Group, name: str, index: tuple[slice, ...] = ()) -> np.ndarray:
+    """Array ``name`` of ``group`` (``[index]`` of it) read from the store, not the cache."""
+    return group.read(name, index)
+
+
+class _Group:
+    """One version of a partition as it is read: its attributes and arrays. Local stores read
+    the files directly (:mod:`~smallcrop_pipelines.storage.zarr_local`; zarr only for an array in
+    another layout); other stores through zarr.
+
+    Raises (on creation): FileNotFoundError (or zarr's error) when the group is not there.
+    """
+
+    def __init__(self, backend: _Backend, asset: str, name: str) -> None:
+        self._backend = backend
+        self._path = f"{asset}/{name}"
+        self._folder = backend.join(asset, name) if backend.local else None
+        self._zarr: zarr.Group | None = None
+        if self._folder is not None:
+            self.attrs = zarr_local.read_group_attributes(self._folder)
+        else:
+            self.attrs = dict(self._zarr_group().attrs)
+
+    def _zarr_group(self) -> zarr.Group:
+        if self._zarr is None:
+            self._zarr = zarr.open_group(self._backend.zarr_store, path=self._path, mode="r")
+        return self._zarr
+
+    def array_keys(self) -> list[str]:
+        if self._folder is None:
+            return sorted(self._zarr_group().array_keys())
+        return sorted(
+            n for n in os.listdir(self._folder) if os.path.isfile(os.path.join(self._folder, n, _MARKER))
+        )
+
+    def ndim(self, name: str) -> int:
+        if self._folder is None:
+            return self._zarr_group()[name].ndim
+        with open(os.path.join(self._folder, name, _MARKER), "rb") as f:
+            return len(json.loads(f.read())["shape"])
+
+    def read(self, name: str, index: tuple[slice, ...] = ()) -> np.ndarray:
+        """``array[index]`` (the whole array by default) as numpy; dtype and byte order kept."""
+        if self._folder is not None:
+            got = zarr_local.read_array(os.path.join(self._folder, name), index, pool=_sync_pool())
+            if got is not None:
+                return got
+        array = self._zarr_group()[name]
+        return np.asarray(array[index] if index else array[...])
 
 
 def _check_arrays(arrays: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:

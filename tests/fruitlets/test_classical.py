@@ -138,6 +138,43 @@ def test_the_batched_sampler_handles_more_points_than_remap_takes():
     np.testing.assert_allclose(out.ravel(), img[5, xs.astype(int)])
 
 
+def test_the_sampler_gives_every_channel_alone_and_nan_outside_in_all_of_them():
+    """Features and disparity are sampled as one four-channel image: each channel's samples are
+    those of that channel sampled alone (a NaN in the disparity stays there), and a point
+    outside the image is NaN in every channel."""
+    from smallcrop_pipelines.fruitlets.classical import _sample
+
+    rng = np.random.default_rng(3)
+    img = rng.normal(size=(40, 50, 4)).astype(np.float32)
+    img[rng.random((40, 50)) < 0.2, 3] = np.nan
+    xs = rng.uniform(-3, 53, (30, 40)).astype(np.float32)
+    ys = rng.uniform(-3, 43, (30, 40)).astype(np.float32)
+    out = _sample(img, xs, ys)
+    assert out.shape == (30, 40, 4)
+    for c in range(4):
+        alone = _sample(np.ascontiguousarray(img[..., c]), xs, ys)
+        assert np.array_equal(out[..., c], alone, equal_nan=True)
+    outside = (xs < -1) | (ys < -1) | (xs > 50) | (ys > 40)
+    assert outside.any() and np.isnan(out[outside]).all()
+
+
+def test_the_median_of_the_finite_samples_is_numpys_nanmedian():
+    from smallcrop_pipelines.fruitlets.classical import _median_of_finite
+
+    rng = np.random.default_rng(4)
+    for trial in range(60):
+        n, m = rng.integers(1, 30), rng.integers(1, 300)
+        values = (rng.normal(size=(n, m, 3)) * 20).astype(np.float32)
+        if trial % 3 == 0:
+            values = np.round(values)  # ties
+        finite = rng.random((n, m)) < rng.uniform(0.05, 1.0)
+        finite[0] = False  # a row without any: NaN
+        want = np.nanmedian(np.where(finite[..., None], values, np.nan)[1:], axis=1)
+        got = _median_of_finite(values, finite)
+        assert got.dtype == np.float32 and np.isnan(got[0]).all()
+        assert np.array_equal(got[1:], want, equal_nan=True)
+
+
 def _fruit(u, v, diameter_px, disparity_px, score=0.5):
     from smallcrop_pipelines.fruitlets.classical import ClassicalFruit
     from smallcrop_pipelines.fruitlets.detections import FruitletDetection
@@ -196,7 +233,7 @@ def test_merged_coarse_and_remaining_rays_equal_one_full_trace():
 
     image, disparity, _ = _scene([((300, 170), 0.012)])  # radius 28.8 px: full-pass step 1 px
     p = ClassicalParams()
-    feats = _shading_invariant(image)
+    feats = _shading_invariant(image, disparity)
     xs, ys, r = np.array([300.0, 150.0]), np.array([170.0, 250.0]), 28.8
     coarse = np.arange(0, p.n_rays, 3)
     rest = np.setdiff1d(np.arange(p.n_rays), coarse)
@@ -350,7 +387,7 @@ def test_the_boundary_is_not_beyond_where_the_surface_behind_the_fruit_starts():
     disparity = np.full((h, w), RIG.fx * RIG.baseline_m / (Z_M + 0.05), np.float32)
     disparity[rho < r_leaf] = RIG.fx * RIG.baseline_m / (Z_M + 0.02)
     disparity[rho < r_fruit] = RIG.fx * RIG.baseline_m / (Z_M - 0.006)
-    feats = _shading_invariant(image)
+    feats = _shading_invariant(image, disparity)
     x, y = np.array([300.0]), np.array([170.0])
     radius = {}
     for limit in (np.inf, ClassicalParams().depth_edge_px):

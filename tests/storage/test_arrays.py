@@ -18,6 +18,7 @@ import pytest
 import zarr
 
 from smallcrop_pipelines.storage import arrays as arrays_module
+from smallcrop_pipelines.storage import zarr_local
 from smallcrop_pipelines.storage.arrays import ArrayStore, PartitionNotFoundError, check_name, chunk_shape
 
 ASSET = "disparity"
@@ -130,6 +131,64 @@ def test_stored_with_blosc_zstd_and_image_chunking(tmp_path):
     assert group["left"].shape == (1080, 1440, 3)
 
 
+def test_cold_reads_are_exact_and_zarr_reads_what_the_store_wrote(tmp_path, monkeypatch):
+    """A local store writes its files itself (``zarr_local``): read back by another process
+    (nothing cached) every dtype, shape, NaN payload and byte order is exact, and zarr reads the
+    same values from the same files."""
+    expected = sample_arrays(3)
+    ArrayStore(tmp_path / "s.zarr").write(ASSET, PART, expected, attrs={"v": 1})
+    monkeypatch.setattr(arrays_module, "_CACHE", arrays_module._ArrayCache(0))
+    fresh = ArrayStore(tmp_path / "s.zarr")
+    assert_same(fresh.read(ASSET, PART), expected)
+    assert fresh.attrs(ASSET, PART) == {"v": 1}
+    group = zarr.open_group(str(tmp_path / "s.zarr"), path=f"{ASSET}/{PART}", mode="r")
+    assert group.attrs["v"] == 1
+    for name, want in expected.items():
+        got = np.asarray(group[name][...])
+        assert got.shape == want.shape and got.dtype == want.dtype, name  # == ignores byte order
+        assert np.array_equal(got, want, equal_nan=want.dtype.kind in "fc"), name
+
+
+def test_the_store_reads_groups_zarr_wrote_and_other_layouts_through_zarr(tmp_path, monkeypatch):
+    """Stores written by zarr itself (the store's writes before ``zarr_local``) read exactly; an
+    array in a layout ``zarr_local`` does not read (another codec, a sharded array, a chunk left
+    out) is read by zarr instead."""
+    root = tmp_path / "s.zarr"
+    expected = sample_arrays(4)
+    group = zarr.open_group(str(root), path=f"{ASSET}/{PART}", mode="w", attributes={"v": 2})
+    for name, array in expected.items():
+        group.create_array(
+            name,
+            data=array,
+            chunks=chunk_shape(array.shape, array.dtype.itemsize),
+            compressors=[arrays_module._compressor(array.dtype)],
+            config={"write_empty_chunks": True},
+        )
+    group.create_array("gzipped", data=np.arange(10.0), chunks=(4,), compressors=[zarr.codecs.GzipCodec()])
+    group.create_array("sharded", data=np.arange(64).reshape(8, 8), chunks=(2, 2), shards=(4, 4))
+    sparse = np.zeros(8)
+    sparse[:2] = 1.0
+    group.create_array(  # the all-zero chunk is not stored: zarr fills it
+        "sparse", data=sparse, chunks=(4,), compressors=[arrays_module._compressor(sparse.dtype)]
+    )
+    assert not (root / ASSET / PART / "sparse" / "c" / "1").exists()
+    monkeypatch.setattr(arrays_module, "_CACHE", arrays_module._ArrayCache(0))
+    back = ArrayStore(root).read(ASSET, PART)
+    assert np.array_equal(back.pop("gzipped"), np.arange(10.0))
+    assert np.array_equal(back.pop("sharded"), np.arange(64).reshape(8, 8))
+    assert np.array_equal(back.pop("sparse"), sparse)
+    # zarr wrote the big-endian array as little-endian bytes: its values come back, native order
+    assert back["big_endian"].dtype.str == "<f8" and np.array_equal(
+        back.pop("big_endian"), expected.pop("big_endian")
+    )
+    assert_same(back, expected)
+    assert ArrayStore(root).attrs(ASSET, PART) == {"v": 2}
+    window = ArrayStore(root).read_window(ASSET, PART, "disparity_px", ((500, 600), (510, 530)))
+    assert window.tobytes() == expected["disparity_px"][500:600, 510:530].tobytes()
+    layout = zarr_local._layout(json.loads((root / ASSET / PART / "gzipped" / "zarr.json").read_text()))
+    assert layout is None  # gzip: not the direct path's
+
+
 @pytest.mark.parametrize(
     ("shape", "itemsize", "chunks"),
     [
@@ -165,16 +224,25 @@ def test_rewrite_replaces_without_leftovers(store):
 def test_failed_write_leaves_previous_version_whole(store, monkeypatch):
     old = sample_arrays(1)
     store.write(ASSET, PART, old, attrs={"v": "old"})
-    real_create = zarr.Group.create_array
+    # the third array fails (a local store writes its files itself, other stores through zarr)
+    real_create, real_local = zarr.Group.create_array, arrays_module._write_array_local
     calls = []
 
-    def failing(self, name, **kwargs):
+    def fail_third(name):
         calls.append(name)
         if len(calls) == 3:
             raise OSError("disk full")
+
+    def failing(self, name, **kwargs):
+        fail_third(name)
         return real_create(self, name, **kwargs)
 
+    def failing_local(folder, array):
+        fail_third(folder)
+        return real_local(folder, array)
+
     monkeypatch.setattr(zarr.Group, "create_array", failing)
+    monkeypatch.setattr(arrays_module, "_write_array_local", failing_local)
     with pytest.raises(OSError, match="disk full"):
         store.write(ASSET, PART, sample_arrays(2), attrs={"v": "new"})
     monkeypatch.undo()
@@ -364,8 +432,8 @@ def test_read_retries_when_partition_is_replaced_while_reading(store, monkeypatc
     real_load = arrays_module._load
     calls = []
 
-    def load_then_replace(array):
-        data = real_load(array)
+    def load_then_replace(group, name, index=()):
+        data = real_load(group, name, index)
         if not calls:
             store.write(ASSET, PART, second)  # a writer replaces the partition mid-read
         calls.append(1)
@@ -569,7 +637,7 @@ def test_the_process_cache_returns_copies_of_the_version_read(tmp_path, monkeypa
     store.write("frames", "k", {"left": image})
     loads = []
     real_load = arrays_module._load
-    monkeypatch.setattr(arrays_module, "_load", lambda a: loads.append(1) or real_load(a))
+    monkeypatch.setattr(arrays_module, "_load", lambda *a: loads.append(1) or real_load(*a))
     got = store.read_array("frames", "k", "left")
     assert loads == [] and np.array_equal(got, image)  # written by this process: no chunk read
     got[:] = 0  # the caller's copy
@@ -612,9 +680,10 @@ def test_read_window_returns_the_part_from_chunks_or_cache(tmp_path, monkeypatch
 
 def test_a_group_created_by_another_process_between_check_and_create_is_fine(tmp_path, monkeypatch):
     """Two batch workers writing their first captures into a new store both create the root and
-    asset groups; zarr's ``mode="a"`` checks then creates, and the loser of that race got
-    ``ContainsGroupError`` (seen in CI: a capture failed with "A group exists in store ... at path
-    ''"). The writer now takes an existing group as it is."""
+    asset groups. Through zarr (object stores) ``mode="a"`` checks then creates, and the loser of
+    that race got ``ContainsGroupError`` (seen in CI: a capture failed with "A group exists in
+    store ... at path ''"): the writer now takes an existing group as it is. A local store writes
+    the group's metadata to a temp name and renames it: the loser replaces it with the same file."""
     real = zarr.open_group
     raced: list[str] = []
 
@@ -626,8 +695,30 @@ def test_a_group_created_by_another_process_between_check_and_create_is_fine(tmp
         return real(store, *args, path=path, mode=mode, **kw)
 
     monkeypatch.setattr(arrays_module.zarr, "open_group", racing_open_group)
-    store = ArrayStore(tmp_path / "race.zarr")
+    url = f"memory://test-{uuid.uuid4().hex}/race.zarr"
+    store = ArrayStore(url)
     store.write("disparities", "a" * 8, {"disparity_px": np.ones((4, 4), np.float32)})
     assert raced == ["", "disparities"]
     monkeypatch.setattr(arrays_module.zarr, "open_group", real)
     assert np.array_equal(store.read_array("disparities", "a" * 8, "disparity_px"), np.ones((4, 4)))
+    forget_memory(url)
+
+    # local: the other process's group appears after the check; the rename replaces it, no error
+    real_isfile = os.path.isfile
+    checked: list[str] = []
+
+    def isfile_then_created(path):
+        there = real_isfile(path)
+        if path.endswith("zarr.json") and path not in checked:
+            checked.append(path)
+            arrays_module.zarr_local.write_group_metadata(os.path.dirname(path), {})  # "the other process"
+            return there
+        return there
+
+    monkeypatch.setattr(arrays_module.os.path, "isfile", isfile_then_created)
+    local = ArrayStore(tmp_path / "race.zarr")
+    local.write("disparities", "a" * 8, {"disparity_px": np.ones((4, 4), np.float32)})
+    monkeypatch.setattr(arrays_module.os.path, "isfile", real_isfile)
+    assert len(checked) >= 2
+    assert np.array_equal(local.read_array("disparities", "a" * 8, "disparity_px"), np.ones((4, 4)))
+    assert zarr.open_group(str(tmp_path / "race.zarr"), path="disparities", mode="r").attrs.asdict() == {}
