@@ -60,6 +60,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 import duckdb
+import numpy as np
 import pandas as pd
 from upath import UPath
 
@@ -73,6 +74,8 @@ from smallcrop_pipelines.storage.schema import (
 
 _ROWS_VIEW = "_smallcrop_rows"
 _STAGE = "_smallcrop_stage"
+#: The staged rows' part index when several partitions of a table are replaced at once.
+_PART = "_smallcrop_part"
 _LOCAL_PROTOCOLS = ("", "file", "local")
 _QUERY_STATEMENTS = frozenset(
     {
@@ -387,13 +390,14 @@ class _DuckDBFile:
         with self._connect(read_only=False) as con:
             _run(con, "BEGIN TRANSACTION")
             try:
-                inserted = []
-                for table, rows, key in parts:
-                    if len(rows):
-                        inserted.append(_replace(con, table, rows, key))
-                    else:
-                        _delete(con, table, key)
-                        inserted.append(0)
+                inserted = [0] * len(parts)
+                for table, indices in _groups(parts):
+                    if len(indices) == 1 and not len(parts[indices[0]][1]):
+                        _delete(con, table, parts[indices[0]][2])
+                        continue
+                    counts = _replace_parts(con, table, [(parts[i][1], parts[i][2]) for i in indices])
+                    for i, n in zip(indices, counts, strict=True):
+                        inserted[i] = n
                 _run(con, "COMMIT")
             except BaseException:
                 _run(con, "ROLLBACK")
@@ -570,7 +574,20 @@ def _inferred_types(con: duckdb.DuckDBPyConnection) -> dict[str, str]:
 
 def _replace(con: duckdb.DuckDBPyConnection, table: str, rows: pd.DataFrame, key: dict[str, object]) -> int:
     """The body of :meth:`TableStore.replace_partition`, inside an open transaction."""
-    con.register(_ROWS_VIEW, rows)
+    return _replace_parts(con, table, [(rows, key)])[0]
+
+
+def _replace_parts(
+    con: duckdb.DuckDBPyConnection, table: str, parts: list[tuple[pd.DataFrame, dict[str, object]]]
+) -> list[int]:
+    """Replace several partitions of one table at once, inside an open transaction: the rows of
+    every part staged together, checked against their own part's key, the partitions deleted and
+    the rows inserted in one statement each (a batch of captures writes its rows with a handful of
+    statements, not a handful per capture: each costs ~1–3 ms). The parts' keys must name the same
+    columns and differ from each other. Returns the rows inserted per part."""
+    rows = parts[0][0] if len(parts) == 1 else pd.concat([r for r, _ in parts], ignore_index=True)
+    part_of = np.repeat(np.arange(len(parts)), [len(r) for r, _ in parts])
+    con.register(_ROWS_VIEW, rows.assign(**{_PART: part_of}) if len(parts) > 1 else rows)
     try:
         inferred = _inferred_types(con)
         registered = TABLES.get(table, {})
@@ -594,24 +611,64 @@ def _replace(con: duckdb.DuckDBPyConnection, table: str, rows: pd.DataFrame, key
             if problem:
                 raise ValueError(f"table {table!r}: column {name!r} {problem}")
         select = ", ".join(f"CAST({_q(n)} AS {columns[c]}) AS {_q(c)}" for n, c in targets.items())
-        _run(con, f"CREATE TEMP TABLE {_STAGE} AS SELECT {select} FROM {_ROWS_VIEW}")
-        for name, value in key.items():
-            column = _lookup(columns, name)
-            clause, params = _key_clause(table, {name: value}, columns)
-            sample = f"any_value(CAST({_q(column)} AS VARCHAR))"
-            bad = _run(con, f"SELECT count(*), {sample} FROM {_STAGE} WHERE NOT ({clause})", params)[0]
-            if bad[0]:
-                raise ValueError(
-                    f"table {table!r}: {bad[0]} of {len(rows)} rows do not match key column {name!r} = "
-                    f"{value!r} (e.g. {bad[1]!r}); every row of a partition must carry its key"
-                )
-        clause, params = _key_clause(table, key, columns)
-        _run(con, f"DELETE FROM {_q(table)} WHERE {clause}", params)
+        part = f", {_q(_PART)}" if len(parts) > 1 else ""
+        _run(con, f"CREATE TEMP TABLE {_STAGE} AS SELECT {select}{part} FROM {_ROWS_VIEW}")
+        # every row carries its own part's key (one query for all parts; the detail on a mismatch)
+        matches, params = [], []
+        for i, (_rows, key) in enumerate(parts):
+            clause, values = _key_clause(table, key, columns)
+            matches.append(f"({_q(_PART)} = {i} AND {clause})" if len(parts) > 1 else f"({clause})")
+            params += values
+        if _run(con, f"SELECT count(*) FROM {_STAGE} WHERE NOT ({' OR '.join(matches)})", params)[0][0]:
+            for i, (part_rows, key) in enumerate(parts):
+                for name, value in key.items():
+                    column = _lookup(columns, name)
+                    clause, values = _key_clause(table, {name: value}, columns)
+                    within = f"{_q(_PART)} = {i} AND " if len(parts) > 1 else ""
+                    sample = f"any_value(CAST({_q(column)} AS VARCHAR))"
+                    bad = _run(
+                        con, f"SELECT count(*), {sample} FROM {_STAGE} WHERE {within}NOT ({clause})", values
+                    )[0]
+                    if bad[0]:
+                        raise ValueError(
+                            f"table {table!r}: {bad[0]} of {len(part_rows)} rows do not match key column "
+                            f"{name!r} = {value!r} (e.g. {bad[1]!r}); every row of a partition must carry its key"
+                        )
+        deletes, params = [], []
+        for _rows, key in parts:
+            clause, values = _key_clause(table, key, columns)
+            deletes.append(f"({clause})")
+            params += values
+        _run(con, f"DELETE FROM {_q(table)} WHERE {' OR '.join(deletes)}", params)
         inserted = _insert(con, table, list(targets.values()))
         _run(con, f"DROP TABLE {_STAGE}")
-        return inserted
+        if inserted != len(rows):  # pragma: no cover - INSERT ... SELECT inserts every staged row
+            raise RuntimeError(f"table {table!r}: {inserted} of {len(rows)} staged rows inserted")
+        return [len(r) for r, _ in parts]
     finally:
         con.unregister(_ROWS_VIEW)
+
+
+def _groups(parts: list[tuple[str, pd.DataFrame, dict[str, object]]]) -> list[tuple[str, list[int]]]:
+    """The parts of :meth:`_DuckDBFile.replace_many` as steps, ``(table, part indices)``: all the
+    parts of a table in one step when every one has rows, their keys name the same columns and no
+    key repeats (:func:`_replace_parts`); otherwise that table's parts one by one, in order.
+    Tables are independent, so only the order within a table matters (and it is kept)."""
+    by_table: dict[str, list[int]] = {}
+    for i, (table, _rows, _key) in enumerate(parts):
+        by_table.setdefault(table, []).append(i)
+    steps: list[tuple[str, list[int]]] = []
+    for table, indices in by_table.items():
+        keys = [parts[i][2] for i in indices]
+        idents = {tuple(sorted((c.lower(), repr(v)) for c, v in key.items())) for key in keys}
+        together = (
+            len(indices) > 1
+            and all(len(parts[i][1]) for i in indices)
+            and len({tuple(sorted(c.lower() for c in key)) for key in keys}) == 1
+            and len(idents) == len(indices)
+        )
+        steps += [(table, indices)] if together else [(table, [i]) for i in indices]
+    return steps
 
 
 def _check_part(table: str, rows: pd.DataFrame, key: Mapping[str, object]) -> dict[str, object]:

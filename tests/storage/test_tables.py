@@ -96,6 +96,68 @@ def test_replace_partitions_replaces_and_deletes_many_at_once(store):
     assert store.replace_partitions([]) == []
 
 
+def test_a_batch_of_partitions_gives_what_one_replacement_after_the_other_gives(tmp_path):
+    """A batch's parts (two tables interleaved, as a batch of captures writes them) are staged per
+    table together; the tables end up as with one ``replace_partition`` after the other — a
+    repeated key and a deletion among them included, which keep their order."""
+    at_once = TableStore(tmp_path / "a" / "smallcrop.duckdb")
+    one_by_one = TableStore(tmp_path / "b" / "smallcrop.duckdb")
+
+    def captures_row(capture: str, ok: bool) -> pd.DataFrame:
+        return pd.DataFrame({"capture": [capture], "ok": [ok], "note": [None if ok else "no tag"]})
+
+    for store in (at_once, one_by_one):
+        store.replace_partition("fruitlet_sizes", sizes("c0", 2), {"capture": "c0"})
+        store.replace_partition("fruitlet_sizes", sizes("c1", 5), {"capture": "c1"})
+    batches = [
+        [  # every part with rows, no key twice: one step per table
+            part
+            for i in range(1, 9)
+            for part in (
+                ("fruitlet_sizes", sizes(f"c{i}", 1 + i % 4, diameter_mm=5.0 + i), {"capture": f"c{i}"}),
+                ("capture_notes", captures_row(f"c{i}", i % 3 != 0), {"capture": f"c{i}"}),
+            )
+        ][: 2 * 8 - 1]
+        + [("fruitlet_sizes", sizes("c0", 1, day=DAY + dt.timedelta(days=3)), {"capture": "c0"})],
+        [  # c2 twice (the later wins) and a deletion of c3: applied in order
+            ("fruitlet_sizes", sizes("c2", 3, diameter_mm=1.0), {"capture": "c2"}),
+            ("fruitlet_sizes", sizes("c3", 0), {"capture": "c3"}),
+            ("fruitlet_sizes", sizes("c2", 1, diameter_mm=2.0), {"capture": "c2"}),
+        ],
+    ]
+    sizes_in = [p for p in batches[0] if p[0] == "fruitlet_sizes" and len(p[1])]
+    assert len(sizes_in) > 1 and len(tables_module._groups(batches[0])) == 2  # one step per table
+    assert [len(i) for _, i in tables_module._groups(batches[1])] == [1, 1, 1]
+    for batch in batches:
+        inserted = at_once.replace_partitions(batch)
+        assert inserted == [len(rows) for _, rows, _ in batch]
+        for table, rows, key in batch:
+            if len(rows):
+                one_by_one.replace_partition(table, rows, key)
+            else:
+                one_by_one.delete_partition(table, key)
+    for table in ("fruitlet_sizes", "capture_notes"):
+        a, b = (
+            s.read(table).sort_values(list(s.read(table).columns)).reset_index(drop=True)
+            for s in (at_once, one_by_one)
+        )
+        pd.testing.assert_frame_equal(a, b)
+    assert at_once.read("fruitlet_sizes", {"capture": "c2"})["diameter_mm"].tolist() == [2.0]
+    assert len(at_once.read("fruitlet_sizes", {"capture": "c3"})) == 0
+
+
+def test_a_batched_part_whose_rows_lack_its_key_names_it_and_writes_nothing(duck):
+    duck.replace_partition("fruitlet_sizes", sizes("c1", 3), {"capture": "c1"})
+    with pytest.raises(ValueError, match=r"1 of 2 rows do not match key column 'capture' = 'c3'"):
+        duck.replace_partitions(
+            [
+                ("fruitlet_sizes", sizes("c2", 2), {"capture": "c2"}),
+                ("fruitlet_sizes", pd.concat([sizes("c3", 1), sizes("c9", 1)]), {"capture": "c3"}),
+            ]
+        )
+    assert duck.read("fruitlet_sizes")["capture"].tolist() == ["c1"] * 3
+
+
 def test_replace_partitions_checks_every_part_before_writing_any(store):
     store.replace_partition("fruitlet_sizes", sizes("c1", 3), {"capture": "c1"})
     with pytest.raises(ValueError, match="key column"):
