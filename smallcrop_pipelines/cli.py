@@ -90,7 +90,7 @@ def _parser() -> argparse.ArgumentParser:
             "--batch-size",
             type=int,
             default=None,
-            help="most captures per Dagster run (default: SMALLCROP_BATCH_SIZE or 16; 1: a run per capture)",
+            help="most captures per Dagster run (default: SMALLCROP_BATCH_SIZE or 32; 1: a run per capture)",
         )
         p.add_argument(
             "--workers",

@@ -189,6 +189,16 @@ def choose_workers(requested: int | None, n_captures: int) -> int:
     return max(1, min(auto, n_captures // MIN_CAPTURES_PER_WORKER))
 
 
+def balanced_batch_size(n_captures: int, batch_size: int, workers: int) -> int:
+    """Captures per batch: at most ``batch_size``, and as many batches as a multiple of
+    ``workers``, so that every worker runs as many batches (none idles while another runs the
+    last one). 160 captures, 32, 2 workers: 6 batches of 27 (not 5 of 32); 64, 32, 2: 2 of 32."""
+    if n_captures < 1:
+        return max(1, batch_size)
+    rounds = -(-n_captures // (workers * batch_size))  # batches per worker
+    return max(1, -(-n_captures // (workers * rounds)))
+
+
 @dataclass(frozen=True)
 class BatchOutcome:
     """What one batch run gave (picklable: it comes back from a worker process)."""
@@ -246,8 +256,8 @@ def run_captures(
         batch_size: most captures per Dagster run (consecutive captures needing the same assets
             share a run; a batch in which a capture fails is re-run capture by capture).
         workers: processes running batches side by side (1: all in this process; ``None``: see
-            :func:`choose_workers`). With more
-            than one, batches are made small enough that every worker gets one.
+            :func:`choose_workers`). Batches are sized so that every worker runs as many
+            (:func:`balanced_batch_size`).
         progress: where one-line progress messages go.
     """
     from smallcrop_pipelines.assets.captures import STEREO_ONLY
@@ -274,8 +284,7 @@ def run_captures(
         progress(f"{len(plan.unchanged)} capture(s) unchanged since their last run: nothing to do for them")
     order = instance.get_dynamic_partitions(CAPTURES.name)
     workers = choose_workers(workers, len(plan.runs))
-    size = max(1, min(batch_size, -(-len(plan.runs) // workers)))
-    batches = batch_runs(plan.runs, order, size)
+    batches = batch_runs(plan.runs, order, balanced_batch_size(len(plan.runs), batch_size, workers))
 
     def failed(run: PlannedRun, reason: str) -> None:
         summary.failed.append((run.ref.relpath, reason))

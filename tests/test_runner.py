@@ -111,3 +111,26 @@ def test_worker_count_follows_the_request_or_the_run_size(monkeypatch):
     assert choose_workers(None, 10) == 3
     with pytest.raises(ValueError, match="workers"):
         choose_workers(0, 10)
+
+
+@pytest.mark.parametrize(
+    ("n", "batch_size", "workers", "size", "batches"),
+    [
+        (160, 32, 2, 27, 6),  # not 5 of 32: one worker would run the fifth alone
+        (64, 32, 2, 32, 2),
+        (64, 16, 2, 16, 4),
+        (10, 32, 2, 5, 2),
+        (7, 32, 1, 7, 1),
+        (100, 32, 3, 17, 6),
+        (1, 1, 2, 1, 1),
+        (0, 32, 2, 32, 0),
+    ],
+)
+def test_batches_are_balanced_over_the_workers(n, batch_size, workers, size, batches):
+    from smallcrop_pipelines.runner import balanced_batch_size
+
+    got = balanced_batch_size(n, batch_size, workers)
+    assert got == size and got <= max(batch_size, 1)
+    n_batches = -(-n // got)
+    assert n_batches == batches
+    assert n_batches % workers == 0 or n_batches < workers or workers == 1

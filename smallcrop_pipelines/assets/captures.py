@@ -69,8 +69,9 @@ STEREO_ONLY: dict[str, tuple[dg.AssetKey, ...]] = {"fruitlets": IMAGE_ASSETS, "s
 VERSION_SOURCES = {IMAGE_ASSETS[0]: "images", POSE_ASSETS[0]: "pose"}
 #: Most captures one run materialises (``SMALLCROP_BATCH_SIZE``): bigger batches spread the
 #: per-run and per-step overhead thinner; a batch with a failing capture is re-run capture by
-#: capture by the CLI, so very large batches make a failure costlier.
-DEFAULT_BATCH_SIZE = int(os.environ.get("SMALLCROP_BATCH_SIZE", "16"))
+#: capture by the CLI, so very large batches make a failure costlier. (64 fruitlet captures on
+#: 2 workers, 2026-12-22: 2 batches of 32 took 57–64 s, 4 of 16 66 s: a run costs ~3 s.)
+DEFAULT_BATCH_SIZE = int(os.environ.get("SMALLCROP_BATCH_SIZE", "32"))
 
 
 @dataclass(frozen=True)

@@ -51,9 +51,11 @@ temp group, each install is a rename, and the one that loses the race raises (``
 writes of the same partition are not safe (two copies into one name can interleave): run one
 materialisation of a partition at a time there.
 
-Arrays go through Zarr's own codecs (Blosc/zstd), never pickle. Dtypes allowed: bool, signed
+Arrays are stored with Zarr's Blosc/zstd codec, never pickle. Dtypes allowed: bool, signed
 and unsigned integers, floats, complex; shape and dtype (byte order included) come back exactly,
-NaN included.
+NaN included. A local store reads and writes its groups' files directly
+(:mod:`~smallcrop_pipelines.storage.zarr_local`: the same Zarr v3 files, without zarr-python's
+event loop, which cost ~2 ms per array); object stores go through zarr.
 """
 
 from __future__ import annotations
