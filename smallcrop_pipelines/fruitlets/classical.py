@@ -380,8 +380,9 @@ def _fruit_disparity(inner_d: np.ndarray, r: float, fx: float, margin_px: float)
 
 def _median_of_finite(values: np.ndarray, finite: np.ndarray) -> np.ndarray:
     """Per row and channel, the median over axis 1 of ``values`` (N, M, C) where ``finite`` (N, M)
-    holds (NaN for a row without any): ``np.nanmedian`` of the masked values, to the bit (the
-    middle one, or the float mean of the middle two), by one sort with the others put last."""
+    holds (NaN for a row without any): the values of ``np.nanmedian`` of the masked values (the
+    middle one, or the float mean of the middle two; only a zero's sign may differ), by one sort
+    with the others put last."""
     k = finite.sum(axis=1)  # (N,)
     srt = np.sort(np.where(finite[..., None], values, np.inf), axis=1)
     rows = np.arange(len(values))[:, None]
@@ -407,9 +408,8 @@ def _trace(
     (unbiased for a blurred step edge). ``features`` is :func:`_shading_invariant`'s (H, W, 4)
     (features and disparity), ``disparity`` the (H, W) disparity alone. ``rays`` picks ray indices
     out of ``n_rays`` (default all); ``ref`` (N, 3) gives the fruit colours (default: measured);
-    ``fx`` is the rig's focal
-    length (px: a fruit's disparity span, :func:`_fruit_disparity`, and its rim). Returns the
-    boundaries and the fruit colours.
+    ``fx`` is the rig's focal length (px: a fruit's disparity span, :func:`_fruit_disparity`, and
+    its rim). Returns the boundaries and the fruit colours.
     """
     h, w = shape
     theta = (np.arange(params.n_rays) if rays is None else np.asarray(rays)) * (2 * np.pi / params.n_rays)
@@ -432,8 +432,9 @@ def _trace(
         ref = np.where(np.isfinite(ref), ref, 0.0).astype(np.float32)
     else:
         ok = np.ones(N, dtype=bool)
-    # (N, n, T) distance to the fruit colour, a channel at a time (summed in channel order, as
-    # einsum over the channel axis does; ~4× faster on the strided channels)
+    # (N, n, T) distance to the fruit colour, a channel at a time (~4× faster than an einsum over
+    # the strided channels; the same float32 sums, in channel order: detections identical on the
+    # development captures)
     dist = np.zeros(colours.shape[:3], np.float32)
     for c in range(3):
         d = colours[..., c] - ref[:, None, None, c]
