@@ -584,7 +584,13 @@ def _replace_parts(
     every part staged together, checked against their own part's key, the partitions deleted and
     the rows inserted in one statement each (a batch of captures writes its rows with a handful of
     statements, not a handful per capture: each costs ~1–3 ms). The parts' keys must name the same
-    columns and differ from each other. Returns the rows inserted per part."""
+    columns and differ from each other; a part without rows only deletes its partition (at least
+    one part has rows; those with rows have the same columns and dtypes, see :func:`_groups`).
+    Returns the rows inserted per part."""
+    deletions = parts
+    parts = [(r, k) for r, k in parts if len(r)]
+    if not parts:
+        raise ValueError(f"table {table!r}: no rows to stage (delete the partitions instead)")
     rows = parts[0][0] if len(parts) == 1 else pd.concat([r for r, _ in parts], ignore_index=True)
     part_of = np.repeat(np.arange(len(parts)), [len(r) for r, _ in parts])
     con.register(_ROWS_VIEW, rows.assign(**{_PART: part_of}) if len(parts) > 1 else rows)
@@ -635,7 +641,7 @@ def _replace_parts(
                             f"{name!r} = {value!r} (e.g. {bad[1]!r}); every row of a partition must carry its key"
                         )
         deletes, params = [], []
-        for _rows, key in parts:
+        for _rows, key in deletions:
             clause, values = _key_clause(table, key, columns)
             deletes.append(f"({clause})")
             params += values
@@ -644,16 +650,19 @@ def _replace_parts(
         _run(con, f"DROP TABLE {_STAGE}")
         if inserted != len(rows):  # pragma: no cover - INSERT ... SELECT inserts every staged row
             raise RuntimeError(f"table {table!r}: {inserted} of {len(rows)} staged rows inserted")
-        return [len(r) for r, _ in parts]
+        return [len(r) for r, _ in deletions]
     finally:
         con.unregister(_ROWS_VIEW)
 
 
 def _groups(parts: list[tuple[str, pd.DataFrame, dict[str, object]]]) -> list[tuple[str, list[int]]]:
     """The parts of :meth:`_DuckDBFile.replace_many` as steps, ``(table, part indices)``: all the
-    parts of a table in one step when every one has rows, their keys name the same columns and no
-    key repeats (:func:`_replace_parts`); otherwise that table's parts one by one, in order.
-    Tables are independent, so only the order within a table matters (and it is kept)."""
+    parts of a table in one step (:func:`_replace_parts`) when their keys name the same columns,
+    no key repeats, and those with rows (one at least) have the same columns, each of one dtype in
+    all of them (:func:`_stage_class`: text of any string dtype is one; a column wholly missing in
+    a part fits any), so that staging them together types them as each alone; otherwise that
+    table's parts one by one, in order. Tables are independent, so only the order within a table
+    matters (and it is kept)."""
     by_table: dict[str, list[int]] = {}
     for i, (table, _rows, _key) in enumerate(parts):
         by_table.setdefault(table, []).append(i)
@@ -661,14 +670,27 @@ def _groups(parts: list[tuple[str, pd.DataFrame, dict[str, object]]]) -> list[tu
     for table, indices in by_table.items():
         keys = [parts[i][2] for i in indices]
         idents = {tuple(sorted((c.lower(), repr(v)) for c, v in key.items())) for key in keys}
+        filled = [parts[i][1] for i in indices if len(parts[i][1])]
         together = (
             len(indices) > 1
-            and all(len(parts[i][1]) for i in indices)
+            and len(filled) > 0
             and len({tuple(sorted(c.lower() for c in key)) for key in keys}) == 1
             and len(idents) == len(indices)
+            and len({tuple(f.columns) for f in filled}) == 1
+            and all(len({_stage_class(f[c]) for f in filled} - {"missing"}) <= 1 for c in filled[0].columns)
         )
         steps += [(table, indices)] if together else [(table, [i]) for i in indices]
     return steps
+
+
+def _stage_class(values: pd.Series) -> str:
+    """What a column of one part is, for :func:`_groups`: ``"missing"`` (every value), ``"text"``
+    (object or string dtype), else its dtype."""
+    if values.isna().all():
+        return "missing"
+    if values.dtype == object or pd.api.types.is_string_dtype(values.dtype):
+        return "text"
+    return values.dtype.str
 
 
 def _check_part(table: str, rows: pd.DataFrame, key: Mapping[str, object]) -> dict[str, object]:

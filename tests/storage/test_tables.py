@@ -109,6 +109,7 @@ def test_a_batch_of_partitions_gives_what_one_replacement_after_the_other_gives(
     for store in (at_once, one_by_one):
         store.replace_partition("fruitlet_sizes", sizes("c0", 2), {"capture": "c0"})
         store.replace_partition("fruitlet_sizes", sizes("c1", 5), {"capture": "c1"})
+        store.replace_partition("fruitlet_sizes", sizes("c20", 2), {"capture": "c20"})
     batches = [
         [  # every part with rows, no key twice: one step per table
             part
@@ -118,7 +119,10 @@ def test_a_batch_of_partitions_gives_what_one_replacement_after_the_other_gives(
                 ("capture_notes", captures_row(f"c{i}", i % 3 != 0), {"capture": f"c{i}"}),
             )
         ][: 2 * 8 - 1]
-        + [("fruitlet_sizes", sizes("c0", 1, day=DAY + dt.timedelta(days=3)), {"capture": "c0"})],
+        + [
+            ("fruitlet_sizes", sizes("c0", 1, day=DAY + dt.timedelta(days=3)), {"capture": "c0"}),
+            ("fruitlet_sizes", sizes("c20", 0), {"capture": "c20"}),  # no rows: deleted, in the same step
+        ],
         [  # c2 twice (the later wins) and a deletion of c3: applied in order
             ("fruitlet_sizes", sizes("c2", 3, diameter_mm=1.0), {"capture": "c2"}),
             ("fruitlet_sizes", sizes("c3", 0), {"capture": "c3"}),
@@ -128,6 +132,13 @@ def test_a_batch_of_partitions_gives_what_one_replacement_after_the_other_gives(
     sizes_in = [p for p in batches[0] if p[0] == "fruitlet_sizes" and len(p[1])]
     assert len(sizes_in) > 1 and len(tables_module._groups(batches[0])) == 2  # one step per table
     assert [len(i) for _, i in tables_module._groups(batches[1])] == [1, 1, 1]
+    other_dtype = sizes("c5", 1).astype({"tag_id": "float64"})  # another dtype: staged alone
+    assert [
+        len(i)
+        for _, i in tables_module._groups(
+            [*batches[0][:2], ("fruitlet_sizes", other_dtype, {"capture": "c5"})]
+        )
+    ] == [1, 1, 1]
     for batch in batches:
         inserted = at_once.replace_partitions(batch)
         assert inserted == [len(rows) for _, rows, _ in batch]
@@ -143,6 +154,7 @@ def test_a_batch_of_partitions_gives_what_one_replacement_after_the_other_gives(
         )
         pd.testing.assert_frame_equal(a, b)
     assert at_once.read("fruitlet_sizes", {"capture": "c2"})["diameter_mm"].tolist() == [2.0]
+    assert len(at_once.read("fruitlet_sizes", {"capture": "c20"})) == 0
     assert len(at_once.read("fruitlet_sizes", {"capture": "c3"})) == 0
 
 
