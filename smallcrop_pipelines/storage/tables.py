@@ -519,6 +519,8 @@ def _check_columns(rows: pd.DataFrame) -> None:
     seen: set[str] = set()
     for column in rows.columns:
         check_identifier(column, "rows column")
+        if column.lower() == _PART:
+            raise ValueError(f"rows column {column!r} is reserved (the store stages rows with it)")
         if column.lower() in seen:
             raise ValueError(f"rows column {column!r} appears twice (names are case-insensitive)")
         seen.add(column.lower())
@@ -581,19 +583,18 @@ def _replace_parts(
     con: duckdb.DuckDBPyConnection, table: str, parts: list[tuple[pd.DataFrame, dict[str, object]]]
 ) -> list[int]:
     """Replace several partitions of one table at once, inside an open transaction: the rows of
-    every part staged together, checked against their own part's key, the partitions deleted and
-    the rows inserted in one statement each (a batch of captures writes its rows with a handful of
-    statements, not a handful per capture: each costs ~1–3 ms). The parts' keys must name the same
-    columns and differ from each other; a part without rows only deletes its partition (at least
-    one part has rows; those with rows have the same columns and dtypes, see :func:`_groups`).
-    Returns the rows inserted per part."""
-    deletions = parts
-    parts = [(r, k) for r, k in parts if len(r)]
-    if not parts:
+    every part staged together (column :data:`_PART` says whose), checked against their own part's
+    key, the partitions deleted and the rows inserted in one statement each (a batch of captures
+    writes its rows with a handful of statements, not a handful per capture: each costs ~1–3 ms).
+    The parts' keys must name the same columns and differ from each other; a part without rows
+    only deletes its partition (at least one part has rows, and the columns of those are each of
+    one kind in all of them: :func:`_groups`). Returns the rows inserted per part."""
+    staged = [i for i, (r, _) in enumerate(parts) if len(r)]
+    if not staged:
         raise ValueError(f"table {table!r}: no rows to stage (delete the partitions instead)")
-    rows = parts[0][0] if len(parts) == 1 else pd.concat([r for r, _ in parts], ignore_index=True)
-    part_of = np.repeat(np.arange(len(parts)), [len(r) for r, _ in parts])
-    con.register(_ROWS_VIEW, rows.assign(**{_PART: part_of}) if len(parts) > 1 else rows)
+    frames = [parts[i][0] for i in staged]
+    rows = frames[0] if len(frames) == 1 else pd.concat(frames, ignore_index=True)
+    con.register(_ROWS_VIEW, rows.assign(**{_PART: np.repeat(staged, [len(f) for f in frames])}))
     try:
         inferred = _inferred_types(con)
         registered = TABLES.get(table, {})
@@ -617,42 +618,50 @@ def _replace_parts(
             if problem:
                 raise ValueError(f"table {table!r}: column {name!r} {problem}")
         select = ", ".join(f"CAST({_q(n)} AS {columns[c]}) AS {_q(c)}" for n, c in targets.items())
-        part = f", {_q(_PART)}" if len(parts) > 1 else ""
-        _run(con, f"CREATE TEMP TABLE {_STAGE} AS SELECT {select}{part} FROM {_ROWS_VIEW}")
-        # every row carries its own part's key (one query for all parts; the detail on a mismatch)
-        matches, params = [], []
-        for i, (_rows, key) in enumerate(parts):
-            clause, values = _key_clause(table, key, columns)
-            matches.append(f"({_q(_PART)} = {i} AND {clause})" if len(parts) > 1 else f"({clause})")
-            params += values
-        if _run(con, f"SELECT count(*) FROM {_STAGE} WHERE NOT ({' OR '.join(matches)})", params)[0][0]:
-            for i, (part_rows, key) in enumerate(parts):
-                for name, value in key.items():
-                    column = _lookup(columns, name)
-                    clause, values = _key_clause(table, {name: value}, columns)
-                    within = f"{_q(_PART)} = {i} AND " if len(parts) > 1 else ""
-                    sample = f"any_value(CAST({_q(column)} AS VARCHAR))"
-                    bad = _run(
-                        con, f"SELECT count(*), {sample} FROM {_STAGE} WHERE {within}NOT ({clause})", values
-                    )[0]
-                    if bad[0]:
-                        raise ValueError(
-                            f"table {table!r}: {bad[0]} of {len(part_rows)} rows do not match key column "
-                            f"{name!r} = {value!r} (e.g. {bad[1]!r}); every row of a partition must carry its key"
-                        )
-        deletes, params = [], []
-        for _rows, key in deletions:
-            clause, values = _key_clause(table, key, columns)
-            deletes.append(f"({clause})")
-            params += values
-        _run(con, f"DELETE FROM {_q(table)} WHERE {' OR '.join(deletes)}", params)
+        _run(con, f"CREATE TEMP TABLE {_STAGE} AS SELECT {select}, {_q(_PART)} FROM {_ROWS_VIEW}")
+        keys = [_key_clause(table, key, columns) for _, key in parts]
+        # every row carries its own part's key: one query for all parts, the detail on a mismatch
+        own = " OR ".join(f"({_q(_PART)} = {i} AND {keys[i][0]})" for i in staged)
+        if _run(
+            con, f"SELECT count(*) FROM {_STAGE} WHERE NOT ({own})", [v for i in staged for v in keys[i][1]]
+        )[0][0]:
+            _raise_key_mismatch(con, table, [(i, parts[i]) for i in staged], columns)
+        _run(
+            con,
+            f"DELETE FROM {_q(table)} WHERE {' OR '.join(f'({clause})' for clause, _ in keys)}",
+            [v for _, values in keys for v in values],
+        )
         inserted = _insert(con, table, list(targets.values()))
         _run(con, f"DROP TABLE {_STAGE}")
         if inserted != len(rows):  # pragma: no cover - INSERT ... SELECT inserts every staged row
             raise RuntimeError(f"table {table!r}: {inserted} of {len(rows)} staged rows inserted")
-        return [len(r) for r, _ in deletions]
+        return [len(r) for r, _ in parts]
     finally:
         con.unregister(_ROWS_VIEW)
+
+
+def _raise_key_mismatch(
+    con: duckdb.DuckDBPyConnection,
+    table: str,
+    staged: list[tuple[int, tuple[pd.DataFrame, dict[str, object]]]],
+    columns: Mapping[str, str],
+) -> None:
+    """Raise the error naming the first part and key column whose staged rows do not carry the key."""
+    for i, (rows, key) in staged:
+        for name, value in key.items():
+            clause, values = _key_clause(table, {name: value}, columns)
+            sample = f"any_value(CAST({_q(_lookup(columns, name))} AS VARCHAR))"
+            bad = _run(
+                con,
+                f"SELECT count(*), {sample} FROM {_STAGE} WHERE {_q(_PART)} = {i} AND NOT ({clause})",
+                values,
+            )[0]
+            if bad[0]:
+                raise ValueError(
+                    f"table {table!r}: {bad[0]} of {len(rows)} rows do not match key column {name!r} = "
+                    f"{value!r} (e.g. {bad[1]!r}); every row of a partition must carry its key"
+                )
+    raise AssertionError("a staged row matches no key, yet every key column matches")  # pragma: no cover
 
 
 def _groups(parts: list[tuple[str, pd.DataFrame, dict[str, object]]]) -> list[tuple[str, list[int]]]:

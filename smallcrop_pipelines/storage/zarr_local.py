@@ -20,7 +20,7 @@ from __future__ import annotations
 import json
 import math
 import os
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable
 from concurrent.futures import Executor
 from functools import lru_cache
 from itertools import product
@@ -76,10 +76,6 @@ def _fill_value(dtype: np.dtype) -> Any:
 def _write_file(path: str, data: bytes | memoryview) -> None:
     with open(path, "wb") as f:
         f.write(data)
-
-
-def _chunk_keys(grid: Iterable[int]) -> Iterator[tuple[int, ...]]:
-    return product(*(range(n) for n in grid))
 
 
 def _chunk_path(folder: str, coords: tuple[int, ...]) -> str:
@@ -175,7 +171,7 @@ def write_array(
         os.makedirs(os.path.dirname(path), exist_ok=True)
         _write_file(path, codec.encode(data.reshape(-1).view(np.uint8)))
 
-    _run(one, list(_chunk_keys(grid)), pool)
+    _run(one, list(product(*(range(n) for n in grid))), pool)
 
 
 def _run(fn: Callable[[tuple[int, ...]], Any], keys: list[tuple[int, ...]], pool: Executor | None) -> list:

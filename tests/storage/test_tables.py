@@ -527,3 +527,10 @@ def test_bad_arguments(store, call, match):
     with pytest.raises(ValueError, match=match):
         call(store)
     assert not store.path.exists()
+
+
+def test_the_staging_column_name_is_reserved(store):
+    rows = sizes("c1", 2).assign(_smallcrop_part=[0, 1])
+    with pytest.raises(ValueError, match="'_smallcrop_part' is reserved"):
+        store.replace_partition("fruitlet_sizes", rows, {"capture": "c1"})
+    assert "fruitlet_sizes" not in store.tables() or len(store.read("fruitlet_sizes")) == 0
