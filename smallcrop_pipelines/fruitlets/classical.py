@@ -36,7 +36,10 @@ simulator, flash captures). Steps, with every scale derived from the rig and the
    for an outline whose depth bump below is a sphere's, ``sphere_bump_min``..``sphere_bump_max``;
    such weak detections come after all others and cannot pick the cluster), SGBM matched at
    least ``min_valid_disparity`` of its inner mask (a lit fruit's skin is matched; the shadow
-   between fruit is not), and its **depth bump** is a sphere's: the disparity of its centre
+   between fruit is not) — or, when it did not, the candidate is lit at least
+   ``min_relative_brightness`` as brightly as the capture's matched fruit (a fruit that a stem or
+   a neighbour in front hides from the right camera; such candidates are admitted after all
+   others) — and its **depth bump** is a sphere's: the disparity of its centre
    over its rim (:func:`_depth_bump`) is ``min_bump_ratio``..``max_bump_ratio`` of what a
    sphere of its diameter at its depth gives (leaves and texture blobs are flat). A detection
    whose sphere's centre lies inside a better one's sphere, or holds its centre, is dropped
@@ -110,6 +113,18 @@ class ClassicalParams:
     #: target fruit have ≥ 0.8 of their mask matched), not the shadows between fruit or a
     #: texture-less backdrop. (0.5 and 0.7 lost target fruit partly hidden by leaves.)
     min_valid_disparity: float = 0.3
+    #: ... unless the candidate is lit at least this share as brightly (the median over its mask
+    #: of R + G + B + 30 DN, the features' brightness) as the median of the capture's fruit admitted
+    #: with a valid disparity. SGBM also leaves unmatched a fruit's skin that a stem or a neighbour
+    #: in front hides from the right camera; such a fruit is lit like the others, while the shadows
+    #: between fruit and the unlit backdrop are much darker under the flash (development seasons
+    #: 1101–1303, candidates dropped for too little valid disparity away from the image's left
+    #: border, L* over the inner disc against the matched fruit's: 0.001–0.49 for all but 5 of the
+    #: 54 that were no fruit, 0.64–1.47 for all but one of the 13 on a fruit). Target recall
+    #: 96.6 → 97.4 % on 1101–1303, 95.0 → 95.2 % on 4404/5505, 92.8 → 93.5 % on 7101/7202,
+    #: precision within 0.4 points (BENCHMARKS.md, *Classical detector alone*); 0.4–0.6 give the
+    #: same detections, 0.3 more false ones. ``inf`` restores the plain rule.
+    min_relative_brightness: float = 0.5
     #: Boundary points farther than this (px), or :attr:`stray_fraction` of the radius, from the
     #: first ellipse are refitted without (edge noise ~1 px; a fruitlet is round to a few %).
     stray_px: float = 1.5
@@ -512,6 +527,10 @@ def _box_counts(integral: np.ndarray, xs: np.ndarray, ys: np.ndarray, half: np.n
     return integral[y1, x1] - integral[y0, x1] - integral[y1, x0] + integral[y0, x0]
 
 
+def _median_of_mask(values: np.ndarray, mask: np.ndarray) -> float:
+    return float(np.median(values[mask]))
+
+
 def _depth_bump(
     disparity: np.ndarray, mask: np.ndarray, origin: tuple[int, int], e: tuple, fruit_d: float, rig: StereoRig
 ) -> tuple[float, float, float]:
@@ -785,19 +804,26 @@ def segment_fruitlets(
     # fruit's darkened limb more often: sizes 0.1 mm smaller on average, same recall); the weak
     # ones (below min_score, kept on a sphere's bump only) after all others, so they take nothing
     scored.sort(key=lambda s: s[0] < p.min_score)
-    for score, j, boundary, free, e, minor, fruit_d in scored:
+    # the brightness (feature channel 2, log units) of the fruit admitted with a disparity, for the
+    # candidates held back on too little valid disparity: admitted after all others when lit like them
+    lit: list[float] = []
+    dim: list[tuple] = []
+
+    def admit(entry: tuple, lit_ref: float | None) -> None:
+        """Mask, depth checks and admission of one scored candidate (``lit_ref``: the second pass)."""
+        score, j, boundary, free, e, minor, fruit_d = entry
         x, y, r = cands[j, 0], cands[j, 1], cands[j, 2]
         why = _no_why if explain is None else partial(_why, explain, x=x, y=y, r=r, score=score)
         if taken[int(round(y)), int(round(x))]:
             why("centre already taken")
-            continue
+            return
         (ecx, ecy), _, _ = e
         # the mask, drawn in a box around the fruit only
         bx0, by0 = np.floor(boundary.min(axis=0)).astype(int) - 1
         bx1, by1 = np.ceil(boundary.max(axis=0)).astype(int) + 2
         bx0, by0, bx1, by1 = max(bx0, 0), max(by0, 0), min(bx1, w), min(by1, h)
         if bx1 <= bx0 or by1 <= by0:
-            continue
+            return
         local = np.zeros((by1 - by0, bx1 - bx0), dtype=np.uint8)
         poly = np.round((boundary - [bx0, by0]) * 16).astype(np.int32)
         cv2.fillPoly(local, [poly], 1, lineType=cv2.LINE_8, shift=4)
@@ -808,34 +834,54 @@ def segment_fruitlets(
                 mask &= ~(disparity[box] > fruit_d + p.occluder_margin_px)
         if mask.sum() < 0.3 * math.pi * (0.5 * minor) ** 2:
             why("mask too small", area_ratio=float(mask.sum() / (math.pi * (0.5 * minor) ** 2)))
-            continue
+            return
         ys_, xs_ = np.nonzero(mask)
         y0, x0 = ys_.min(), xs_.min()
         crop = np.ascontiguousarray(mask[y0 : ys_.max() + 1, x0 : xs_.max() + 1])
         origin = (int(x0 + bx0), int(y0 + by0))
         bump, bump_exp, valid = _depth_bump(disparity, crop, origin, e, fruit_d, rig)
+        brightness = partial(_median_of_mask, features[box][..., 2], mask)
         if np.isfinite(fruit_d) and valid < p.min_valid_disparity:
-            why("too little valid disparity", valid=valid)
-            continue  # mostly unmatched: a shadow between fruit or a texture-less backdrop, not a lit fruit
+            if lit_ref is None:
+                dim.append(entry)
+                return
+            if brightness() < lit_ref:
+                why("too little valid disparity", valid=valid, brightness=brightness() - lit_ref)
+                return  # mostly unmatched and dark: a shadow between fruit or a texture-less backdrop
         if np.isfinite(bump) and not (
             p.min_bump_ratio * bump_exp - p.bump_noise_px
             <= bump
             <= p.max_bump_ratio * bump_exp + 8 * p.bump_noise_px
         ):
             why("depth bump not a sphere's", bump_px=bump, bump_expected_px=bump_exp)
-            continue  # flat (leaf, texture) or something in front of its centre: not a fruit
+            return  # flat (leaf, texture) or something in front of its centre: not a fruit
         if score < p.min_score and not (
             np.isfinite(bump) and p.sphere_bump_min * bump_exp <= bump <= p.sphere_bump_max * bump_exp
         ):
             why("weak outline without a sphere's bump", bump_px=bump, bump_expected_px=bump_exp)
-            continue  # a weak outline needs a sphere's depth bump
+            return  # a weak outline needs a sphere's depth bump
         taken[box] |= mask
+        if lit_ref is None and np.isfinite(fruit_d):
+            lit.append(brightness())
         det = FruitletDetection(
             crop, origin, score, False, fit_points=boundary[free].copy(), outline_seen=float(free.mean())
         )
         fruits.append(
             (score, ClassicalFruit(det, np.array([ecx, ecy]), boundary, ~free, e, fruit_d, bump, bump_exp))
         )
+
+    for entry in scored:
+        admit(entry, None)
+    # held back on too little valid disparity: a fruit whose matches a stem or a neighbour in front
+    # hides from the right camera is as lit as the others; a shadow or the unlit backdrop is not
+    if not lit:
+        lit_ref = math.inf  # no matched fruit to compare with
+    elif p.min_relative_brightness <= 0:
+        lit_ref = -math.inf
+    else:
+        lit_ref = float(np.median(lit)) + BRIGHTNESS_WEIGHT * math.log(p.min_relative_brightness)
+    for entry in dim:
+        admit(entry, lit_ref)
     fruits.sort(key=lambda s: -s[0])
     found = [f for _, f in fruits]
     unnested = _drop_nested(found, rig)

@@ -211,16 +211,47 @@ def test_a_detection_without_disparity_does_not_pick_the_tagged_cluster():
     assert [f.detection.in_cluster for f in out] == [True, True, True, False]
 
 
-def test_a_sphere_without_valid_disparity_inside_is_rejected():
-    """A round patch whose inside SGBM could not match (a shadow between fruit) is not a fruit."""
+def _unmatched(disparity, centre, radius_m):
+    """``disparity`` with the inside of the sphere at ``centre`` unmatched but for a thin ring."""
+    ys, xs = np.mgrid[: RIG.height, : RIG.width]
+    rho = np.hypot(xs - centre[0], ys - centre[1]) / (radius_m * RIG.fx / Z_M)
+    holed = disparity.copy()
+    holed[(rho < 0.8) & ((rho < 0.25) | (rho > 0.35))] = np.nan
+    return holed
+
+
+def test_a_sphere_without_valid_disparity_inside_is_rejected_with_nothing_lit_to_compare():
+    """A round patch whose inside SGBM could not match is not taken for a fruit when no fruit of
+    the capture was matched: there is nothing to tell a lit fruit from a shadow by."""
     image, disparity, tag = _scene([((300, 170), 0.006)])
     assert len(segment_fruitlets(image, disparity, RIG, tag)) == 1
+    assert segment_fruitlets(image, _unmatched(disparity, (300, 170), 0.006), RIG, tag) == []
+
+
+def test_an_unmatched_fruit_lit_like_the_others_is_kept_a_dark_patch_is_not():
+    """Beside matched fruit, an unmatched round patch is kept when it is lit like them (a fruit
+    that a stem in front hides from the right camera) and dropped when it is dark (a shadow between
+    fruit, the unlit backdrop)."""
+    from smallcrop_pipelines.fruitlets.classical import ClassicalParams
+
+    spheres = [((220, 170), 0.005), ((300, 170), 0.005), ((380, 170), 0.005)]
+    image, disparity, tag = _scene(spheres)
+    holed = _unmatched(disparity, (300, 170), 0.005)
+    assert len(segment_fruitlets(image, disparity, RIG, tag)) == 3
+    fruits = segment_fruitlets(image, holed, RIG, tag)
+    assert len(fruits) == 3 and any(np.hypot(*(f.centre_px - [300, 170])) < 3 for f in fruits)
+    plain = ClassicalParams(min_relative_brightness=float("inf"))  # the valid-disparity rule alone
+    assert len(segment_fruitlets(image, holed, RIG, tag, plain)) == 2
+
+    r_px = 0.005 * RIG.fx / Z_M
     ys, xs = np.mgrid[: RIG.height, : RIG.width]
-    r_px = 0.006 * RIG.fx / Z_M
-    holed = disparity.copy()
-    rho = np.hypot(xs - 300, ys - 170) / r_px
-    holed[(rho < 0.8) & ((rho < 0.25) | (rho > 0.35))] = np.nan  # a thin ring of matches remains
-    assert segment_fruitlets(image, holed, RIG, tag) == []
+    patch = np.hypot(xs - 300, ys - 170) < r_px
+    dark = image.copy()
+    dark[patch] = (0.3 * dark[patch]).astype(np.uint8)  # lit 0.3 as brightly
+    fruits, log = _explained(dark, holed, tag)
+    assert len(fruits) == 2 and all(np.hypot(*(f.centre_px - [300, 170])) > 30 for f in fruits)
+    at_patch = [e for e in log if np.hypot(e["x"] - 300, e["y"] - 170) < 5 and e["r"] > 0.5 * r_px]
+    assert any(e["stage"] == "too little valid disparity" and e["brightness"] < 0 for e in at_patch)
 
 
 def test_merged_coarse_and_remaining_rays_equal_one_full_trace():
