@@ -120,12 +120,18 @@ class _ArrayCache:
         self._lock = threading.Lock()
 
     def get(self, key: tuple[str, str, str, str], index: tuple[slice, ...] = ()) -> np.ndarray | None:
-        """A copy of the cached array (or of its part ``array[index]``), or None."""
+        """A copy of the cached array (or of its part ``array[index]``), or None.
+
+        Raises:
+            zarr_local.TooManyAxesError: ``index`` has more axes than the array.
+        """
         with self._lock:
             array = self._items.get(key)
             if array is None:
                 return None
             self._items.move_to_end(key)
+        if len(index) > array.ndim:
+            raise zarr_local.TooManyAxesError(f"{len(index)} axes for a {array.ndim}-d array")
         return (array[index] if index else array).copy()
 
     def put(self, key: tuple[str, str, str, str], array: np.ndarray) -> None:
@@ -695,13 +701,12 @@ class ArrayStore:
         def load(group: _Group, names: list[str], token: str | None) -> np.ndarray:
             if name not in names:
                 raise KeyError(f"{self.url}/{asset}/{partition}: no array {name!r} (has {names})")
-            ndim = group.ndim(name)
-            if len(index) > ndim:
-                raise ValueError(
-                    f"read_window {asset}/{partition}/{name}: {len(index)} axes for a {ndim}-d array"
-                )
-            cached = _CACHE.get((self.url, asset, token, name), tuple(index)) if token is not None else None
-            return cached if cached is not None else _load(group, name, tuple(index))
+            try:  # the axes are checked by whichever reads the window (no metadata read twice)
+                key = (self.url, asset, token, name)
+                cached = _CACHE.get(key, tuple(index)) if token is not None else None
+                return cached if cached is not None else _load(group, name, tuple(index))
+            except zarr_local.TooManyAxesError as e:
+                raise ValueError(f"read_window {asset}/{partition}/{name}: {e}") from None
 
         _attrs, part = self._open(asset, partition, load)
         return part
@@ -815,19 +820,19 @@ class _Group:
             n for n in os.listdir(self._folder) if os.path.isfile(os.path.join(self._folder, n, _MARKER))
         )
 
-    def ndim(self, name: str) -> int:
-        if self._folder is None:
-            return self._zarr_group()[name].ndim
-        with open(os.path.join(self._folder, name, _MARKER), "rb") as f:
-            return len(json.loads(f.read())["shape"])
-
     def read(self, name: str, index: tuple[slice, ...] = ()) -> np.ndarray:
-        """``array[index]`` (the whole array by default) as numpy; dtype and byte order kept."""
+        """``array[index]`` (the whole array by default) as numpy; dtype and byte order kept.
+
+        Raises:
+            zarr_local.TooManyAxesError: ``index`` has more axes than the array.
+        """
         if self._folder is not None:
             got = zarr_local.read_array(os.path.join(self._folder, name), index, pool=_sync_pool())
             if got is not None:
                 return got
         array = self._zarr_group()[name]
+        if len(index) > array.ndim:
+            raise zarr_local.TooManyAxesError(f"{len(index)} axes for a {array.ndim}-d array")
         return np.asarray(array[index] if index else array[...])
 
 

@@ -31,6 +31,11 @@ from numcodecs.blosc import Blosc
 
 _METADATA = "zarr.json"
 
+
+class TooManyAxesError(ValueError):
+    """An index with more axes than the array has (the message says how many of each)."""
+
+
 #: numpy dtype kinds and sizes -> Zarr v3 data type names (the dtypes the store accepts).
 _DATA_TYPES = {
     ("b", 1): "bool",
@@ -223,12 +228,15 @@ def read_array(
 
     Raises:
         FileNotFoundError: no array metadata at ``folder``.
+        TooManyAxesError: ``index`` has more axes than the array.
     """
     with open(os.path.join(folder, _METADATA), "rb") as f:
         layout = _layout(json.loads(f.read()))
     if layout is None:
         return None
     dtype, shape, chunks, codec = layout
+    if len(index) > len(shape):
+        raise TooManyAxesError(f"{len(index)} axes for a {len(shape)}-d array")
     bounds = []
     for axis, size in enumerate(shape):
         s = index[axis] if axis < len(index) else slice(None)

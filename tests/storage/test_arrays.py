@@ -663,6 +663,15 @@ def test_read_window_returns_the_part_from_chunks_or_cache(tmp_path, monkeypatch
     assert part.shape == (520, 310, 3) and np.array_equal(part, image[10:530, 590:900])
     d = fresh.read_window("frames", "k", "d", ((0, 20), (595, 605)))
     assert np.array_equal(d, disparity[0:20, 595:605], equal_nan=True) and d.dtype == np.float32
+    with pytest.raises(ValueError, match="read_window frames/k/d: 3 axes for a 2-d array"):
+        fresh.read_window("frames", "k", "d", ((0, 1),) * 3)  # from the files
+    url = f"memory://test-{uuid.uuid4().hex}/s.zarr"
+    ArrayStore(url).write("frames", "k", {"d": disparity})
+    try:
+        with pytest.raises(ValueError, match="read_window frames/k/d: 3 axes for a 2-d array"):
+            ArrayStore(url).read_window("frames", "k", "d", ((0, 1),) * 3)  # through zarr
+    finally:
+        forget_memory(url)
     # from the cache: cut from the whole array, a copy the caller may write into
     monkeypatch.setattr(arrays_module, "_CACHE", arrays_module._ArrayCache(1 << 24))
     store = ArrayStore(path)
@@ -672,8 +681,8 @@ def test_read_window_returns_the_part_from_chunks_or_cache(tmp_path, monkeypatch
     assert np.array_equal(store.read_window("frames", "k", "left", ((1, 3), (2, 4))), image[1:3, 2:4])
     with pytest.raises(ValueError, match="bad range"):
         store.read_window("frames", "k", "left", ((5, 2),))
-    with pytest.raises(ValueError, match="4 axes"):
-        store.read_window("frames", "k", "left", ((0, 1),) * 4)
+    with pytest.raises(ValueError, match="read_window frames/k/left: 4 axes for a 3-d array"):
+        store.read_window("frames", "k", "left", ((0, 1),) * 4)  # from the cache
     with pytest.raises(KeyError, match="no array 'right'"):
         store.read_window("frames", "k", "right", ((0, 1),))
 
