@@ -30,7 +30,13 @@ simulator, flash captures). Steps, with every scale derived from the rig and the
 4. **Fit and checks.** ``cv2.fitEllipse`` on the unoccluded boundary points, refitted without
    the points off it by more than edge noise and a fruitlet's out-of-roundness
    (``stray_px``/``stray_fraction``: inside, an occluder of the fruit's own depth; outside,
-   something of its colour beyond it, a touching fruit or a stem); the candidate is kept when
+   something of its colour beyond it, a touching fruit or a stem). An ellipse that is not round
+   enough gets a second chance (``consensus_trials``; :func:`_consensus_arcs`): the largest
+   part of the outline that one circle explains — an occluder of the fruit's colour or depth
+   that the disparity cannot flag cuts the outline with its own edge — refitted, when what runs
+   on beyond that circle is short (``max_beyond_arc``) and the candidate is shaded as a sphere
+   under the flash (its limb darker than its centre: ``max_limb_ratio``, :func:`_limb_ratio`);
+   such detections come after all others. The candidate is kept when
    its diameter is physical, the ellipse is round enough (``min_axis_ratio``), its boundary is
    sharp and consistent (these make the score: at least ``min_score``, or ``min_score_sphere``
    for an outline whose depth bump below is a sphere's, ``sphere_bump_min``..``sphere_bump_max``;
@@ -64,6 +70,7 @@ ellipse on the unoccluded part only (:attr:`ClassicalFruit.fit_points`).
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from functools import partial
@@ -129,6 +136,28 @@ class ClassicalParams:
     #: first ellipse are refitted without (edge noise ~1 px; a fruitlet is round to a few %).
     stray_px: float = 1.5
     stray_fraction: float = 0.08
+    #: A fruit whose ellipse is not round enough is given a second chance on the largest part of
+    #: its free outline that one circle explains (within the stray tolerance), of this many
+    #: circles through three of its points (0: no second chance). The arc has at least
+    #: ``min_unoccluded`` of the rays, so at least a third of the free points: 64 triples miss
+    #: one all on it with a chance of at most 1 in 20 (an arc of half of them: 1 in 5000).
+    consensus_trials: int = 64
+    #: ... whose free outline beyond that circle (rays whose edge lies outside it) is at most this
+    #: share of the rays: an occluder of the fruit's colour at its depth cuts the outline inside
+    #: the fruit, a touching stem's base or neighbour's edge runs on over a few rays; a long stretch
+    #: beyond means the circle is a rounded part of something larger (a leaf's tip, the gap
+    #: between fruit). (Development seasons 5505, 7202: of the rescued target fruit three in four
+    #: have 0–4 such rays of 72, median 2; the rescued non-fruit median 15.)
+    max_beyond_arc: float = 1 / 12
+    #: ... and such a fruit must be shaded as a sphere lit from the camera: the median brightness
+    #: of its limb ring (``0.75 < ρ < 0.92``) at most this share of its centre disc's
+    #: (``ρ < 0.4``; :func:`_limb_ratio`). A Lambertian sphere under the flash gives 0.56 (the
+    #: mean of ``√(1 − ρ²)`` over each part), 0.77 after an sRGB tone curve; ambient light ``A``
+    #: times the flash's raises it to ``(A + 0.54) / (A + 0.96)``; a surface lit flat (a leaf, the
+    #: backdrop) gives 1. At 0.85 a linear camera's fruit may have ambient light up to 1.8× the
+    #: flash's, an sRGB camera's up to 0.4× (the simulator's: 0.03–0.2×). (Development seasons
+    #: 5505, 7202, every detection: fruit median 0.60, 95 % below 0.84; false ones median 1.0.)
+    max_limb_ratio: float = 0.85
     #: A boundary point is occluded when the disparity just outside it exceeds the fruit's
     #: maximum disparity by more than this (px).
     occluder_margin_px: float = 1.5
@@ -318,6 +347,66 @@ def _fit_ellipse(points: np.ndarray) -> tuple | None:
     if not (math.isfinite(cx + cy + a + b) and min(a, b) > 1.0):
         return None
     return e
+
+
+@functools.lru_cache(maxsize=8)
+def _unit_triples(trials: int) -> np.ndarray:
+    """(trials, 3) sorted uniform numbers in [0, 1): a fixed draw (the same outline gives the
+    same arc), scaled to each outline's number of free points by :func:`_consensus_arcs`."""
+    return np.sort(np.random.default_rng(0).random((trials, 3)), axis=1)
+
+
+def _consensus_arcs(boundary: np.ndarray, free: np.ndarray, r: np.ndarray, tol: np.ndarray, trials: int):
+    """Per outline, the ``free`` boundary points within ``tol`` px of the circle that explains
+    most of them, of ``trials`` circles through three of its free points (radius 0.5..1.9 ``r``,
+    the trace's search range); all outlines at once.
+
+    Args:
+        boundary: (N, n, 2) boundary points, x, y.
+        free: (N, n) bool, the points that may be fitted.
+        r, tol: (N,) candidate radius and inlier tolerance, px.
+
+    Returns:
+        (N, n) bool: each outline's arc (no point where no circle was found).
+    """
+    N, n = free.shape
+    m = free.sum(axis=1)
+    order = np.argsort(~free, axis=1, kind="stable")  # free points first, in ray order
+    k = np.floor(_unit_triples(trials)[None] * m[:, None, None]).astype(np.intp)  # (N, trials, 3)
+    distinct = (k[..., 0] < k[..., 1]) & (k[..., 1] < k[..., 2])
+    rays = np.take_along_axis(order, k.reshape(N, -1), axis=1).reshape(N, trials, 3)
+    pts = np.take_along_axis(boundary, rays.reshape(N, -1)[..., None], axis=1).reshape(N, trials, 3, 2)
+    (ax, ay), (bx, by), (cx, cy) = (pts[..., i, :].transpose(2, 0, 1) for i in range(3))
+    d = 2 * (ax * (by - cy) + bx * (cy - ay) + cx * (ay - by))
+    ok = distinct & (np.abs(d) > 1e-6)
+    d = np.where(ok, d, 1.0)
+    sa, sb, sc = ax**2 + ay**2, bx**2 + by**2, cx**2 + cy**2
+    ux = (sa * (by - cy) + sb * (cy - ay) + sc * (ay - by)) / d
+    uy = (sa * (cx - bx) + sb * (ax - cx) + sc * (bx - ax)) / d
+    rad = np.hypot(ax - ux, ay - uy)
+    ok &= (rad >= 0.5 * r[:, None]) & (rad <= 1.9 * r[:, None])
+    # inliers: | |point - centre| - rad | <= tol, i.e. the squared distance within the squared bounds
+    lo = (np.maximum(rad - tol[:, None], 0.0) ** 2).astype(np.float32)[..., None]
+    hi = ((rad + tol[:, None]) ** 2).astype(np.float32)[..., None]
+    pts = boundary.astype(np.float32)
+    dx = pts[:, None, :, 0] - ux.astype(np.float32)[..., None]  # (N, trials, n)
+    dy = pts[:, None, :, 1] - uy.astype(np.float32)[..., None]
+    d2 = dx * dx
+    d2 += dy * dy
+    inliers = (d2 >= lo) & (d2 <= hi) & free[:, None, :] & ok[..., None]
+    best = np.argmax(inliers.sum(axis=2), axis=1)
+    return inliers[np.arange(N), best]
+
+
+def _onto_ellipse(e: tuple, points: np.ndarray) -> np.ndarray:
+    """``points`` (n, 2) moved along the line from the ellipse's centre onto the ellipse."""
+    (cx, cy), (a, b), ang = e
+    t = np.deg2rad(ang)
+    c, s = math.cos(t), math.sin(t)
+    dx, dy = points[:, 0] - cx, points[:, 1] - cy
+    u, v = c * dx + s * dy, -s * dx + c * dy
+    rho = np.maximum(np.sqrt((u / (a / 2)) ** 2 + (v / (b / 2)) ** 2), 1e-9)
+    return np.stack([cx + dx / rho, cy + dy / rho], axis=1)
 
 
 def _ellipse_radial_residual(e: tuple, points: np.ndarray) -> np.ndarray:
@@ -531,6 +620,30 @@ def _median_of_mask(values: np.ndarray, mask: np.ndarray) -> float:
     return float(np.median(values[mask]))
 
 
+def _ellipse_rho(shape: tuple[int, int], origin: tuple[int, int], e: tuple) -> np.ndarray:
+    """(h, w) normalised radius ``ρ`` of the ellipse ``e`` (1 on it) at the pixels of an (h, w)
+    crop whose top-left pixel is ``origin`` (x, y) in the image."""
+    (cx, cy), (a, b), ang = e
+    ys, xs = np.mgrid[: shape[0], : shape[1]]
+    t = math.radians(ang)
+    u = (xs + origin[0] - cx) * math.cos(t) + (ys + origin[1] - cy) * math.sin(t)
+    v = -(xs + origin[0] - cx) * math.sin(t) + (ys + origin[1] - cy) * math.cos(t)
+    return np.sqrt((u / (a / 2)) ** 2 + (v / (b / 2)) ** 2)
+
+
+def _limb_ratio(image: np.ndarray, mask: np.ndarray, origin: tuple[int, int], e: tuple) -> float:
+    """Median brightness (R + G + B) of a fruit's limb ring (``0.75 < ρ < 0.92`` of its ellipse)
+    over its centre disc's (``ρ < 0.4``), over its mask ``mask`` (a crop at ``origin``); NaN when
+    either part has fewer than 6 pixels (see :attr:`ClassicalParams.max_limb_ratio`)."""
+    h, w = mask.shape
+    rho = _ellipse_rho(mask.shape, origin, e)
+    grey = image[origin[1] : origin[1] + h, origin[0] : origin[0] + w].sum(axis=2, dtype=np.float32)
+    ring, core = grey[mask & (rho > 0.75) & (rho < 0.92)], grey[mask & (rho < 0.4)]
+    if ring.size < 6 or core.size < 6:
+        return float("nan")
+    return float(np.median(ring) / max(float(np.median(core)), 1.0))
+
+
 def _depth_bump(
     disparity: np.ndarray, mask: np.ndarray, origin: tuple[int, int], e: tuple, fruit_d: float, rig: StereoRig
 ) -> tuple[float, float, float]:
@@ -543,13 +656,9 @@ def _depth_bump(
     medians of the centre disc and of the symmetric rim ring of a tilted plane agree). Only the
     fruit's own mask pixels count. NaN, NaN when either part has too few valid disparities.
     """
-    (cx, cy), (a, b), ang = e
+    _, (a, b), _ = e
     h, w = mask.shape
-    ys, xs = np.mgrid[:h, :w]
-    t = math.radians(ang)
-    u = (xs + origin[0] - cx) * math.cos(t) + (ys + origin[1] - cy) * math.sin(t)
-    v = -(xs + origin[0] - cx) * math.sin(t) + (ys + origin[1] - cy) * math.cos(t)
-    rho = np.sqrt((u / (a / 2)) ** 2 + (v / (b / 2)) ** 2)
+    rho = _ellipse_rho(mask.shape, origin, e)
     d = disparity[origin[1] : origin[1] + h, origin[0] : origin[0] + w]
     ok = mask & np.isfinite(d)
     centre, rim = d[ok & (rho < 0.35)], d[ok & (rho > 0.6) & (rho < 0.9)]
@@ -653,6 +762,7 @@ EXPLAIN_STAGES = (
     "too little valid disparity",
     "depth bump not a sphere's",
     "weak outline without a sphere's bump",
+    "arc without a sphere's shading",
     "nested in a better fruit",
     "too large for its cluster",
     "kept",
@@ -743,6 +853,36 @@ def segment_fruitlets(
     taken = np.zeros((h, w), dtype=bool)
     fruits: list[tuple[float, ClassicalFruit]] = []
     scored = []
+    pending = []  # not round: (j, boundary, free, strength, fruit_d, axis ratio)
+
+    def finish(j, boundary, free, strength, fruit_d, e, res, rescued: bool) -> None:
+        """Size, position and score checks of one candidate's ellipse ``e``; into ``scored``."""
+        x, y, r, _ = cands[j]
+        why = _no_why if explain is None else partial(_why, explain, x=x, y=y, r=r)
+        (ecx, ecy), (ea, eb), _ = e
+        major, minor = max(ea, eb), min(ea, eb)
+        if minor / major < p.min_axis_ratio:
+            why("not round (axis ratio)", axis_ratio=minor / major)
+            return
+        z = rig.depth_m(fruit_d) if np.isfinite(fruit_d) else z_tag
+        d_mm = minor * z / rig.fx * 1000.0
+        if not (p.min_diameter_mm <= d_mm <= p.max_diameter_mm):
+            why("diameter out of range", diameter_mm=d_mm)
+            return
+        if math.hypot(ecx - x, ecy - y) > 0.5 * minor:
+            why("ellipse off the candidate", shift_px=math.hypot(ecx - x, ecy - y))
+            return
+        rms = float(np.sqrt(np.mean(res[free] ** 2))) / (0.5 * minor)
+        score = float(
+            math.sqrt(free.mean())
+            * math.exp(-((rms / p.rms_scale) ** 2))
+            * (1 - math.exp(-float(np.median(strength[free])) / (2 * p.min_edge_step)))
+        )
+        if score < min(p.min_score, p.min_score_sphere):
+            why("low score", score=score, rms=rms, unoccluded=float(free.mean()))
+            return
+        scored.append((score, j, boundary, free, e, minor, fruit_d, rescued))
+
     for j in sel.tolist():
         x, y, r, _ = cands[j]
         if j not in traced:
@@ -776,34 +916,52 @@ def segment_fruitlets(
             free = free & ~stray
             e = _fit_ellipse(boundary[free]) or e
             res = _ellipse_radial_residual(e, boundary)
-        (ecx, ecy), (ea, eb), _ = e
-        major, minor = max(ea, eb), min(ea, eb)
-        if minor / major < p.min_axis_ratio:
-            why("not round (axis ratio)", axis_ratio=minor / major)
-            continue
-        z = rig.depth_m(fruit_d) if np.isfinite(fruit_d) else z_tag
-        d_mm = minor * z / rig.fx * 1000.0
-        if not (p.min_diameter_mm <= d_mm <= p.max_diameter_mm):
-            why("diameter out of range", diameter_mm=d_mm)
-            continue
-        if math.hypot(ecx - x, ecy - y) > 0.5 * minor:
-            why("ellipse off the candidate", shift_px=math.hypot(ecx - x, ecy - y))
-            continue
-        rms = float(np.sqrt(np.mean(res[free] ** 2))) / (0.5 * minor)
-        score = float(
-            math.sqrt(free.mean())
-            * math.exp(-((rms / p.rms_scale) ** 2))
-            * (1 - math.exp(-float(np.median(strength[free])) / (2 * p.min_edge_step)))
+        (ea, eb) = e[1]
+        if min(ea, eb) / max(ea, eb) < p.min_axis_ratio and p.consensus_trials > 0:
+            pending.append((j, boundary, free, strength, fruit_d, min(ea, eb) / max(ea, eb)))
+            continue  # not round: a second chance below, on the round part of its outline
+        finish(j, boundary, free, strength, fruit_d, e, res, False)
+
+    # the outline mixes the fruit's edge with something of its colour at its depth (an occluder's
+    # edge, a neighbour's far side): keep the largest part that one circle explains, all at once
+    rs = cands[[q[0] for q in pending], 2] if pending else np.zeros(0)
+    tols = np.maximum(p.stray_px, p.stray_fraction * rs)
+    arcs = [
+        _consensus_arcs(
+            np.stack([q[1] for q in pending[i : i + 64]]),
+            np.stack([q[2] for q in pending[i : i + 64]]),
+            rs[i : i + 64],
+            tols[i : i + 64],
+            p.consensus_trials,
         )
-        if score < min(p.min_score, p.min_score_sphere):
-            why("low score", score=score, rms=rms, unoccluded=float(free.mean()))
+        for i in range(0, len(pending), 64)  # 64 at a time: (64, trials, n_rays) arrays
+    ]
+    least = max(6, p.min_unoccluded * p.n_rays)
+    for (j, boundary, free, strength, fruit_d, ratio), arc, tol in zip(
+        pending, (a for chunk in arcs for a in chunk), tols, strict=True
+    ):
+        e = _fit_ellipse(boundary[arc]) if arc.sum() >= least else None
+        if e is not None:  # the ellipse takes back the free points it explains
+            arc = free & (np.abs(_ellipse_radial_residual(e, boundary)) <= tol)
+            e = _fit_ellipse(boundary[arc]) if arc.sum() >= least else None
+        if e is not None:
+            res = _ellipse_radial_residual(e, boundary)
+            beyond = (free & ~arc & (res > 0)).sum()  # long: the circle is part of something larger
+            if beyond > p.max_beyond_arc * p.n_rays or min(e[1]) < p.min_axis_ratio * max(e[1]):
+                e = None
+        if e is None:
+            if explain is not None:
+                _why(explain, "not round (axis ratio)", *cands[j, :3], axis_ratio=ratio)
             continue
-        scored.append((score, j, boundary, free, e, minor, fruit_d))
+        # the mask ends at the ellipse where the outline ran on beyond it
+        boundary = np.where((res > tol)[:, None], _onto_ellipse(e, boundary), boundary)
+        finish(j, boundary, arc, strength, fruit_d, e, res, True)
 
     # masks, strongest blob first (ordering by score instead takes the tighter outline inside a
     # fruit's darkened limb more often: sizes 0.1 mm smaller on average, same recall); the weak
-    # ones (below min_score, kept on a sphere's bump only) after all others, so they take nothing
-    scored.sort(key=lambda s: s[0] < p.min_score)
+    # ones (below min_score, kept on a sphere's bump only) and those found on the round part of an
+    # outline that was not round after all others, so they take nothing (candidates are in blob order)
+    scored.sort(key=lambda s: (s[0] < p.min_score or s[7], s[1]))
     # the brightness (feature channel 2, log units) of the fruit admitted with a disparity, for the
     # candidates held back on too little valid disparity: admitted after all others when lit like them
     lit: list[float] = []
@@ -811,7 +969,7 @@ def segment_fruitlets(
 
     def admit(entry: tuple, lit_ref: float | None) -> None:
         """Mask, depth checks and admission of one scored candidate (``lit_ref``: the second pass)."""
-        score, j, boundary, free, e, minor, fruit_d = entry
+        score, j, boundary, free, e, minor, fruit_d, rescued = entry
         x, y, r = cands[j, 0], cands[j, 1], cands[j, 2]
         why = _no_why if explain is None else partial(_why, explain, x=x, y=y, r=r, score=score)
         if taken[int(round(y)), int(round(x))]:
@@ -860,6 +1018,11 @@ def segment_fruitlets(
         ):
             why("weak outline without a sphere's bump", bump_px=bump, bump_expected_px=bump_exp)
             return  # a weak outline needs a sphere's depth bump
+        if rescued:
+            limb = _limb_ratio(image, crop, origin, e)
+            if not limb <= p.max_limb_ratio:
+                why("arc without a sphere's shading", limb_ratio=limb)
+                return  # a round arc of something lit flat (a leaf, the backdrop): not a fruit
         taken[box] |= mask
         if lit_ref is None and np.isfinite(fruit_d):
             lit.append(brightness())

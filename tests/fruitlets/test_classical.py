@@ -428,3 +428,85 @@ def test_the_boundary_is_not_beyond_where_the_surface_behind_the_fruit_starts():
         assert not tr.occluded.any()
     assert np.median(radius[np.inf]) == pytest.approx(r_leaf, abs=1.0)  # colour alone: the leaf
     assert np.abs(radius[ClassicalParams().depth_edge_px] - r_fruit).max() < 1.0
+
+
+def test_the_consensus_arc_is_the_part_of_an_outline_one_circle_explains():
+    from smallcrop_pipelines.fruitlets.classical import _consensus_arcs
+
+    def _consensus_arc(boundary, free, r, tol, trials):  # one outline
+        return _consensus_arcs(boundary[None], free[None], np.array([r]), np.array([tol]), trials)[0]
+
+    theta = np.linspace(0, 2 * np.pi, 72, endpoint=False)
+    circle = np.stack([100 + 20 * np.cos(theta), 80 + 20 * np.sin(theta)], axis=1)
+    free = np.ones(72, dtype=bool)
+    free[::9] = False  # some rays without an edge of the fruit's own
+    # 30 % of the outline runs on beyond the fruit (a touching neighbour of its colour)
+    bulge = (theta > 1.0) & (theta < 3.2)
+    boundary = circle.copy()
+    boundary[bulge] = np.stack([100 + 30 * np.cos(theta), 80 + 30 * np.sin(theta)], axis=1)[bulge]
+    assert np.array_equal(_consensus_arc(boundary, free, 20.0, 1.6, 200), free & ~bulge)
+    # a straight cut across the fruit (an occluder's edge): the round part is kept, the cut not
+    cut = circle.copy()
+    chord = cut[:, 0] > 110
+    cut[chord, 0] = 110
+    arc = _consensus_arc(cut, free, 20.0, 1.6, 200)
+    on_circle = np.abs(np.hypot(cut[:, 0] - 100, cut[:, 1] - 80) - 20) <= 1.6
+    assert arc[free & on_circle].mean() > 0.95 and arc[chord & ~on_circle].sum() <= 2
+    assert _consensus_arc(boundary, np.arange(72) < 2, 20.0, 1.6, 200).sum() == 0  # no three points
+
+
+def test_the_limb_ratio_tells_a_sphere_under_the_flash_from_a_flat_disc():
+    from smallcrop_pipelines.fruitlets.classical import _limb_ratio
+
+    r_px = 0.006 * RIG.fx / Z_M
+    image, _, _ = _scene([((300, 170), 0.006)])
+    ys, xs = np.mgrid[: RIG.height, : RIG.width]
+    disc = (xs - 300) ** 2 + (ys - 170) ** 2 < r_px**2
+    ellipse = ((300.0, 170.0), (2 * r_px, 2 * r_px), 0.0)
+    # the scene's sphere is 120·√(1-ρ²) + 15 per channel: (45 + 390·0.54) / (45 + 390·0.96)
+    assert _limb_ratio(image, disc, (0, 0), ellipse) == pytest.approx(0.61, abs=0.03)
+    image[disc] = (111, 167, 79)  # the same disc painted flat
+    assert _limb_ratio(image, disc, (0, 0), ellipse) == pytest.approx(1.0, abs=0.03)
+    assert np.isnan(_limb_ratio(image, disc & (xs < 290), (0, 0), ellipse))  # no centre left
+
+
+def _cut_fruit():
+    """A 12 mm fruit whose right part a dark leaf at the fruit's own front depth hides: the
+    occlusion test cannot flag the leaf's edge, so the outline is a round arc and a straight cut."""
+    image, disparity, tag = _scene([((300, 170), 0.006)])
+    r_px = 0.006 * RIG.fx / Z_M
+    ys, xs = np.mgrid[: RIG.height, : RIG.width]
+    leaf = (
+        ((xs - 300) + 0.3 * (ys - 170) > 0.3 * r_px) & (np.abs(ys - 170) < 2 * r_px) & (xs < 300 + 2 * r_px)
+    )
+    image[leaf] = (20, 45, 15)
+    disparity[leaf] = RIG.fx * RIG.baseline_m / (Z_M - 0.006)
+    return image, disparity, tag, leaf
+
+
+def test_a_fruit_cut_by_a_leaf_at_its_depth_is_found_on_its_round_arc():
+    from dataclasses import replace
+
+    from smallcrop_pipelines.fruitlets.classical import ClassicalParams
+
+    image, disparity, tag, leaf = _cut_fruit()
+    at_centre = [
+        f for f in segment_fruitlets(image, disparity, RIG, tag) if np.hypot(*(f.centre_px - [300, 170])) < 2
+    ]
+    assert len(at_centre) == 1
+    fruit = at_centre[0]
+    assert fruit.detection.outline_seen < 0.8  # the cut is not the fruit's outline
+    mask = fruit.detection.full_mask(leaf.shape)
+    assert (mask & leaf).sum() < 0.1 * mask.sum()  # the mask stops at the leaf (to its edge's blur)
+    s = size_detection(fruit.detection, disparity, RIG, min_outline_seen=0.0)
+    assert s.diameter_mm == pytest.approx(12.0 * (1 - 0.006 / Z_M), rel=0.06)
+    # without the second chance on the round arc the whole fruit is not found (only fragments)
+    plain = replace(ClassicalParams(), consensus_trials=0)
+    for f in segment_fruitlets(image, disparity, RIG, tag, params=plain):
+        assert np.hypot(*(f.centre_px - [300, 170])) > 2 or min(f.ellipse[1]) < 20
+    # and an arc that is not shaded as a sphere under the flash is not a fruit
+    strict = replace(ClassicalParams(), max_limb_ratio=0.5)
+    log: list[dict] = []
+    found = segment_fruitlets(image, disparity, RIG, tag, params=strict, explain=log)
+    assert not any(np.hypot(*(f.centre_px - [300, 170])) < 2 for f in found)
+    assert any(e["stage"] == "arc without a sphere's shading" and e["limb_ratio"] > 0.5 for e in log)
