@@ -70,10 +70,9 @@ ellipse on the unoccluded part only (:attr:`ClassicalFruit.fit_points`).
 
 from __future__ import annotations
 
-import functools
 import math
 from dataclasses import dataclass
-from functools import partial
+from functools import lru_cache, partial
 
 import cv2
 import numpy as np
@@ -349,7 +348,7 @@ def _fit_ellipse(points: np.ndarray) -> tuple | None:
     return e
 
 
-@functools.lru_cache(maxsize=8)
+@lru_cache(maxsize=8)
 def _unit_triples(trials: int) -> np.ndarray:
     """(trials, 3) sorted uniform numbers in [0, 1): a fixed draw (the same outline gives the
     same arc), scaled to each outline's number of free points by :func:`_consensus_arcs`."""
@@ -947,8 +946,7 @@ def segment_fruitlets(
         if e is not None:
             res = _ellipse_radial_residual(e, boundary)
             beyond = (free & ~arc & (res > 0)).sum()  # long: the circle is part of something larger
-            if beyond > p.max_beyond_arc * p.n_rays or min(e[1]) < p.min_axis_ratio * max(e[1]):
-                e = None
+            e = None if beyond > p.max_beyond_arc * p.n_rays else e
         if e is None:
             if explain is not None:
                 _why(explain, "not round (axis ratio)", *cands[j, :3], axis_ratio=ratio)
