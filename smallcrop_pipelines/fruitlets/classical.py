@@ -397,26 +397,28 @@ def _consensus_arcs(boundary: np.ndarray, free: np.ndarray, r: np.ndarray, tol: 
     return inliers[np.arange(N), best]
 
 
+def _ellipse_rho(e: tuple, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Normalised radius ``ρ`` (1 on the ellipse ``e``) of the points ``(x, y)``, any shape, and
+    their offsets ``(dx, dy)`` from its centre."""
+    (cx, cy), (a, b), ang = e
+    t = math.radians(ang)
+    c, s = math.cos(t), math.sin(t)
+    dx, dy = x - cx, y - cy
+    u, v = c * dx + s * dy, -s * dx + c * dy
+    return np.sqrt((u / (a / 2)) ** 2 + (v / (b / 2)) ** 2), dx, dy
+
+
 def _onto_ellipse(e: tuple, points: np.ndarray) -> np.ndarray:
     """``points`` (n, 2) moved along the line from the ellipse's centre onto the ellipse."""
-    (cx, cy), (a, b), ang = e
-    t = np.deg2rad(ang)
-    c, s = math.cos(t), math.sin(t)
-    dx, dy = points[:, 0] - cx, points[:, 1] - cy
-    u, v = c * dx + s * dy, -s * dx + c * dy
-    rho = np.maximum(np.sqrt((u / (a / 2)) ** 2 + (v / (b / 2)) ** 2), 1e-9)
-    return np.stack([cx + dx / rho, cy + dy / rho], axis=1)
+    rho, dx, dy = _ellipse_rho(e, points[:, 0], points[:, 1])
+    rho = np.maximum(rho, 1e-9)
+    return np.stack([e[0][0] + dx / rho, e[0][1] + dy / rho], axis=1)
 
 
 def _ellipse_radial_residual(e: tuple, points: np.ndarray) -> np.ndarray:
     """Signed distance-like residual (px) of points to an ellipse: >0 outside, <0 inside."""
-    (cx, cy), (a, b), ang = e
-    t = np.deg2rad(ang)
-    c, s = math.cos(t), math.sin(t)
-    dx, dy = points[:, 0] - cx, points[:, 1] - cy
-    u, v = c * dx + s * dy, -s * dx + c * dy
-    rho = np.sqrt((u / (a / 2)) ** 2 + (v / (b / 2)) ** 2)
-    return (rho - 1.0) * 0.25 * (a + b)
+    rho, _, _ = _ellipse_rho(e, points[:, 0], points[:, 1])
+    return (rho - 1.0) * 0.25 * (e[1][0] + e[1][1])
 
 
 @dataclass
@@ -619,15 +621,11 @@ def _median_of_mask(values: np.ndarray, mask: np.ndarray) -> float:
     return float(np.median(values[mask]))
 
 
-def _ellipse_rho(shape: tuple[int, int], origin: tuple[int, int], e: tuple) -> np.ndarray:
-    """(h, w) normalised radius ``ρ`` of the ellipse ``e`` (1 on it) at the pixels of an (h, w)
-    crop whose top-left pixel is ``origin`` (x, y) in the image."""
-    (cx, cy), (a, b), ang = e
+def _crop_rho(shape: tuple[int, int], origin: tuple[int, int], e: tuple) -> np.ndarray:
+    """(h, w) normalised radius ``ρ`` of the ellipse ``e`` at the pixels of an (h, w) crop whose
+    top-left pixel is ``origin`` (x, y) in the image."""
     ys, xs = np.mgrid[: shape[0], : shape[1]]
-    t = math.radians(ang)
-    u = (xs + origin[0] - cx) * math.cos(t) + (ys + origin[1] - cy) * math.sin(t)
-    v = -(xs + origin[0] - cx) * math.sin(t) + (ys + origin[1] - cy) * math.cos(t)
-    return np.sqrt((u / (a / 2)) ** 2 + (v / (b / 2)) ** 2)
+    return _ellipse_rho(e, xs + origin[0], ys + origin[1])[0]
 
 
 def _limb_ratio(image: np.ndarray, mask: np.ndarray, origin: tuple[int, int], e: tuple) -> float:
@@ -635,7 +633,7 @@ def _limb_ratio(image: np.ndarray, mask: np.ndarray, origin: tuple[int, int], e:
     over its centre disc's (``ρ < 0.4``), over its mask ``mask`` (a crop at ``origin``); NaN when
     either part has fewer than 6 pixels (see :attr:`ClassicalParams.max_limb_ratio`)."""
     h, w = mask.shape
-    rho = _ellipse_rho(mask.shape, origin, e)
+    rho = _crop_rho(mask.shape, origin, e)
     grey = image[origin[1] : origin[1] + h, origin[0] : origin[0] + w].sum(axis=2, dtype=np.float32)
     ring, core = grey[mask & (rho > 0.75) & (rho < 0.92)], grey[mask & (rho < 0.4)]
     if ring.size < 6 or core.size < 6:
@@ -657,7 +655,7 @@ def _depth_bump(
     """
     _, (a, b), _ = e
     h, w = mask.shape
-    rho = _ellipse_rho(mask.shape, origin, e)
+    rho = _crop_rho(mask.shape, origin, e)
     d = disparity[origin[1] : origin[1] + h, origin[0] : origin[0] + w]
     ok = mask & np.isfinite(d)
     centre, rim = d[ok & (rho < 0.35)], d[ok & (rho > 0.6) & (rho < 0.9)]
