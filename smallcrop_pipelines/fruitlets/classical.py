@@ -348,6 +348,10 @@ def _fit_ellipse(points: np.ndarray) -> tuple | None:
     return e
 
 
+#: Outlines per batch of :func:`_consensus_arcs`.
+_ARC_BATCH = 64
+
+
 @lru_cache(maxsize=8)
 def _unit_triples(trials: int) -> np.ndarray:
     """(trials, 3) sorted uniform numbers in [0, 1): a fixed draw (the same outline gives the
@@ -368,6 +372,11 @@ def _consensus_arcs(boundary: np.ndarray, free: np.ndarray, r: np.ndarray, tol: 
     Returns:
         (N, n) bool: each outline's arc (no point where no circle was found).
     """
+    if not len(free):
+        return np.zeros(free.shape, dtype=bool)
+    if len(free) > _ARC_BATCH:  # bounded memory: (batch, trials, n) arrays
+        parts = [slice(i, i + _ARC_BATCH) for i in range(0, len(free), _ARC_BATCH)]
+        return np.concatenate([_consensus_arcs(boundary[q], free[q], r[q], tol[q], trials) for q in parts])
     N, n = free.shape
     m = free.sum(axis=1)
     order = np.argsort(~free, axis=1, kind="stable")  # free points first, in ray order
@@ -913,7 +922,7 @@ def segment_fruitlets(
             free = free & ~stray
             e = _fit_ellipse(boundary[free]) or e
             res = _ellipse_radial_residual(e, boundary)
-        (ea, eb) = e[1]
+        ea, eb = e[1]
         if min(ea, eb) / max(ea, eb) < p.min_axis_ratio and p.consensus_trials > 0:
             pending.append((j, boundary, free, strength, fruit_d, min(ea, eb) / max(ea, eb)))
             continue  # not round: a second chance below, on the round part of its outline
@@ -921,22 +930,13 @@ def segment_fruitlets(
 
     # the outline mixes the fruit's edge with something of its colour at its depth (an occluder's
     # edge, a neighbour's far side): keep the largest part that one circle explains, all at once
-    rs = cands[[q[0] for q in pending], 2] if pending else np.zeros(0)
+    rs = cands[[q[0] for q in pending], 2]
     tols = np.maximum(p.stray_px, p.stray_fraction * rs)
-    arcs = [
-        _consensus_arcs(
-            np.stack([q[1] for q in pending[i : i + 64]]),
-            np.stack([q[2] for q in pending[i : i + 64]]),
-            rs[i : i + 64],
-            tols[i : i + 64],
-            p.consensus_trials,
-        )
-        for i in range(0, len(pending), 64)  # 64 at a time: (64, trials, n_rays) arrays
-    ]
+    boundaries = np.array([q[1] for q in pending], dtype=np.float64).reshape(-1, p.n_rays, 2)
+    frees = np.array([q[2] for q in pending], dtype=bool).reshape(-1, p.n_rays)
+    arcs = _consensus_arcs(boundaries, frees, rs, tols, p.consensus_trials)
     least = max(6, p.min_unoccluded * p.n_rays)
-    for (j, boundary, free, strength, fruit_d, ratio), arc, tol in zip(
-        pending, (a for chunk in arcs for a in chunk), tols, strict=True
-    ):
+    for (j, boundary, free, strength, fruit_d, ratio), arc, tol in zip(pending, arcs, tols, strict=True):
         e = _fit_ellipse(boundary[arc]) if arc.sum() >= least else None
         if e is not None:  # the ellipse takes back the free points it explains
             arc = free & (np.abs(_ellipse_radial_residual(e, boundary)) <= tol)

@@ -453,6 +453,13 @@ def test_the_consensus_arc_is_the_part_of_an_outline_one_circle_explains():
     on_circle = np.abs(np.hypot(cut[:, 0] - 100, cut[:, 1] - 80) - 20) <= 1.6
     assert arc[free & on_circle].mean() > 0.95 and arc[chord & ~on_circle].sum() <= 2
     assert _consensus_arc(boundary, np.arange(72) < 2, 20.0, 1.6, 200).sum() == 0  # no three points
+    # many outlines at once (in batches) give each its own arc
+    many = _consensus_arcs(
+        np.stack([boundary, cut] * 40), np.stack([free] * 80), np.full(80, 20.0), np.full(80, 1.6), 200
+    )
+    assert np.array_equal(many[0::2], np.stack([free & ~bulge] * 40)) and np.array_equal(
+        many[1::2], np.stack([arc] * 40)
+    )
 
 
 def test_the_limb_ratio_tells_a_sphere_under_the_flash_from_a_flat_disc():
