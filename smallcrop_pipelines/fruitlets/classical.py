@@ -922,9 +922,9 @@ def segment_fruitlets(
             free = free & ~stray
             e = _fit_ellipse(boundary[free]) or e
             res = _ellipse_radial_residual(e, boundary)
-        ea, eb = e[1]
-        if min(ea, eb) / max(ea, eb) < p.min_axis_ratio and p.consensus_trials > 0:
-            pending.append((j, boundary, free, strength, fruit_d, min(ea, eb) / max(ea, eb)))
+        ratio = min(e[1]) / max(e[1])
+        if ratio < p.min_axis_ratio and p.consensus_trials > 0:
+            pending.append((j, boundary, free, strength, fruit_d, ratio))
             continue  # not round: a second chance below, on the round part of its outline
         finish(j, boundary, free, strength, fruit_d, e, res, False)
 
@@ -999,8 +999,9 @@ def segment_fruitlets(
             if lit_ref is None:
                 dim.append(entry)
                 return
-            if brightness() < lit_ref:
-                why("too little valid disparity", valid=valid, brightness=brightness() - lit_ref)
+            relative = brightness() - lit_ref
+            if relative < 0:
+                why("too little valid disparity", valid=valid, brightness=relative)
                 return  # mostly unmatched and dark: a shadow between fruit or a texture-less backdrop
         if np.isfinite(bump) and not (
             p.min_bump_ratio * bump_exp - p.bump_noise_px
