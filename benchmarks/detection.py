@@ -1,7 +1,7 @@
 """Classical fruitlet detector benchmark: recall, precision, sizing and speed, without Dagster.
 
 Run ``.venv/bin/python benchmarks/detection.py [--seeds 101,202] [--clusters 6] [--days 2]
-[--compare] [--limit N] [--explain] [--growth] [--min-outline-seen F]``. Per seed it
+[--compare] [--limit N] [--explain] [--growth] [--min-outline-seen F] [--diameter-fit FIT]``. Per seed it
 
 1. simulates a small season (:func:`smallcrop_pipelines.sim.season.simulate_fruitlet_season`,
    1440×1080, one capture per cluster per day; ``--days 2`` gives the thesis' days 1 and 8) and
@@ -10,8 +10,8 @@ Run ``.venv/bin/python benchmarks/detection.py [--seeds 101,202] [--clusters 6] 
 2. per capture runs the in-process chain of the fruitlet pipeline: the left image
    (``ReplayStereoCamera.read``), ``SgbmDisparity().compute`` over the pipeline's fruitlet search range,
    ``detect_tags`` + ``cluster_tag``, :func:`~smallcrop_pipelines.fruitlets.classical.segment_fruitlets`
-   and :func:`~smallcrop_pipelines.fruitlets.sizing.size_detection` (``--min-outline-seen``: its
-   ``min_outline_seen``), timing the segmentation;
+   and :func:`~smallcrop_pipelines.fruitlets.sizing.size_detection` (``--min-outline-seen``,
+   ``--diameter-fit``: its ``min_outline_seen``, ``diameter_fit``), timing the segmentation;
 3. builds a ``fruitlet_sizes``-like frame and scores it with
    :mod:`smallcrop_pipelines.evaluation.fruitlets` (the matching the real benchmark uses).
 
@@ -64,7 +64,13 @@ from smallcrop_pipelines.evaluation.fruitlets import (  # noqa: E402
     size_errors,
     vision_growth,
 )
-from smallcrop_pipelines.fruitlets.sizing import MIN_OUTLINE_SEEN, size_detection, size_record  # noqa: E402
+from smallcrop_pipelines.fruitlets.sizing import (  # noqa: E402
+    DIAMETER_FIT,
+    DIAMETER_FITS,
+    MIN_OUTLINE_SEEN,
+    size_detection,
+    size_record,
+)
 from smallcrop_pipelines.fruitlets.tags import TagDetection  # noqa: E402
 
 CACHE = Path("/tmp/det_cache")
@@ -400,6 +406,12 @@ def main(argv: list[str] | None = None) -> int:
         help="size only outlines seen at least this much (sizing.MIN_OUTLINE_SEEN)",
     )
     ap.add_argument(
+        "--diameter-fit",
+        choices=DIAMETER_FITS,
+        default=DIAMETER_FIT,
+        help="what the diameter in px is taken from (sizing.DIAMETER_FIT)",
+    )
+    ap.add_argument(
         "--growth", action="store_true", help="the abscise percent with perfect association and class"
     )
     args = ap.parse_args(argv)
@@ -431,7 +443,9 @@ def main(argv: list[str] | None = None) -> int:
         truths[seed] = truth
         baseline = records[0]["rig"].baseline_m
         for name, fn in versions.items():
-            sizes, times = run(fn, records, min_outline_seen=args.min_outline_seen)
+            sizes, times = run(
+                fn, records, min_outline_seen=args.min_outline_seen, diameter_fit=args.diameter_fit
+            )
             sizes = sizes.assign(capture=sizes["capture"].map(lambda c, s=seed: f"{s}_{c}"))
             m, joined = score(sizes, truth, baseline)
             if args.growth:

@@ -188,7 +188,7 @@ def _day_and_name(frame_attrs: dict) -> tuple[dt.date | None, str]:
 
 @capture_asset(
     group_name=GROUP,
-    code_version="3",
+    code_version="4",
     deps=[fruitlet_masks],
     pool="duckdb_writer",
     kinds={"duckdb"},
@@ -196,10 +196,12 @@ def _day_and_name(frame_attrs: dict) -> tuple[dt.date | None, str]:
 def fruitlet_sizes(context: dg.AssetExecutionContext, arrays: ArrayStoreResource, tables: TableStoreResource):
     """Ellipse sizes of the capture's fruitlets -> table ``fruitlet_sizes`` (CONTRACTS.md §6).
 
-    ``diameter_mm = minor_px · Z / fx`` with ``Z`` the depth of the largest disparity in a square
-    window at the fruit centre (:mod:`smallcrop_pipelines.fruitlets.sizing`). Extra columns:
+    ``diameter_mm = diameter_px · Z / fx`` with ``Z`` the depth of the largest disparity in a square
+    window at the fruit centre and ``diameter_px`` the diameter of the circle fitted to the outline
+    (:mod:`smallcrop_pipelines.fruitlets.sizing`; ``major_px``, ``minor_px``: its
+    ``cv2.fitEllipse`` ellipse). Extra columns:
     ``capture_key``, ``outcome`` (why ``diameter_mm`` is NULL), ``n_fit_points``, ``outline_seen`` (the
-    share of the outline seen unoccluded: under 0.8 the fruit is not sized), the fruit
+    share of the outline seen unoccluded: under 0.8 the fruit is not sized), ``diameter_px``, the fruit
     centre in the cluster tag's frame ``x_tag_m, y_tag_m, z_tag_m`` (for association: the median
     3-D point of the mask, :func:`~smallcrop_pipelines.fruitlets.centres.fruit_centre_camera`) and
     ``depth_support``, the share of the mask with a valid disparity, 0 for a sliver no wider than the
@@ -272,7 +274,7 @@ def _sizes(context: dg.AssetExecutionContext, arrays: ArrayStoreResource, key: s
     }
     if len(sizes):
         metadata["sizes"] = markdown_table(
-            sizes[["detection_id", "in_cluster", "score", "minor_px", "disparity_px", "diameter_mm"]]
+            sizes[["detection_id", "in_cluster", "score", "diameter_px", "disparity_px", "diameter_mm"]]
         )
     return CaptureOutput(
         metadata=metadata,
@@ -300,6 +302,7 @@ _SIZE_COLUMNS = (
     "outcome",
     "n_fit_points",
     "outline_seen",
+    "diameter_px",
     "x_tag_m",
     "y_tag_m",
     "z_tag_m",

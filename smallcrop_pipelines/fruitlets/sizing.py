@@ -1,22 +1,43 @@
-"""Ellipse sizing of a segmented fruitlet (thesis §5.2.3).
+"""Sizing of a segmented fruitlet (thesis §5.2.3, with the diameter taken from a circle).
 
-``diameter_mm = minor_axis_px · baseline_m / d · 1000`` with ``d`` the largest disparity in a
-square window at the fruit centre (the fruit's nearest surface; the window keeps one bad
-disparity from deciding), over the detection's own mask pixels only: an occluder in front of
-part of the window must not lend the fruit its depth. With a principal-point offset
-(``cx_right != cx``) the same formula reads ``minor_axis_px · Z / fx`` with ``Z`` the rig's depth
-of ``d`` (CONTRACTS.md §1), which is what is computed.
+``diameter_mm = diameter_px · baseline_m / d · 1000`` with ``d`` the largest disparity in a square
+window at the fruit centre (the fruit's nearest surface; the window keeps one bad disparity from
+deciding), over the detection's own mask pixels only: an occluder in front of part of the window
+must not lend the fruit its depth. With a principal-point offset (``cx_right != cx``) the same
+formula reads ``diameter_px · Z / fx`` with ``Z`` the rig's depth of ``d`` (CONTRACTS.md §1),
+which is what is computed.
 
-The ellipse is ``cv2.fitEllipse`` on the detection's ``fit_points`` (its unoccluded outline)
-when it has them, else on its mask's outer contour. A binary mask's contour runs through the
-centres of its boundary pixels, half a pixel inside the true outline, so contour-fitted axes get
-1 px added.
+The outline is the detection's ``fit_points`` (its unoccluded outline) when it has them, else its
+mask's outer contour. ``cv2.fitEllipse`` on it gives the ellipse of the table (``u_px, v_px``,
+``major_px``, ``minor_px``) and the checks below. ``diameter_px`` is, by default
+(:data:`DIAMETER_FIT` ``"circle"``), the diameter of the circle fitted to the same points
+(:func:`fit_circle`: geometric least squares, soft-L1 weights); ``"minor_axis"`` takes the
+ellipse's minor axis, as the thesis does. A binary mask's contour runs through the centres of its
+boundary pixels, half a pixel inside the true outline, so contour-fitted widths get 1 px added.
+
+Why a circle: an ellipse has two parameters more (axis ratio, angle), and on the arc a partly
+hidden fruit shows they are poorly fixed — edge noise leaves the smaller of two uncertain axes
+short (on half an outline with 0.5 px edge noise: minor axis −0.4 px ± 0.65, circle −0.0 ± 0.16;
+``tests/fruitlets/test_sizing.py``). On the simulator's fruit (matched target fruit of
+development season 5505, against the caliper truth, the largest equatorial diameter) the minor
+axis was −0.20 mm low at ≥ 90 % of the outline seen, −0.39 at 70–80 %, −0.52 at 60–70 %; the
+circle +0.07, −0.09, −0.17, with equal or smaller scatter. For growth what counts is how a
+fruit's size error changes from day to day (the view changes): the std of that change on nine
+development seasons (seeds 1101, 2202, 3303, 4404, 5505, 6606, 7101, 7202, 8808; 40 clusters × 4
+days) was 0.148 → 0.135 mm at ≥ 90 % seen and 0.196 → 0.177 at ≥ 80 % (minor axis → circle;
+about 0.13 mm of it is the silhouette of a slightly elongated fruit seen from another side, which
+no fit removes). Greene's abscise percent with perfect association, mean absolute error over the
+54 day pairs of those seasons: 5.93 points (minor axis) → 5.13 (circle), paired difference −0.81
+(90 % interval over seasons −1.14 to −0.47); over the 2-day pairs 9.6 → 8.1; on Day 4–8 alone
+5.1 → 5.4 (no gain there). The circle overstates an elongated fruit seen side-on by up to half
+the difference of its axes, an error nearly the same on every day that cancels in growth (and in
+the abscise rule, which is relative to the MFG).
 
 An outline whose ellipse is much flatter than a fruitlet can look is not sized: a fruitlet's
 length is at most about 1.25× its diameter, so from any view its silhouette's minor/major axis
 ratio is at least :data:`MIN_AXIS_RATIO` (0.8). A flatter ellipse means the visible outline was
 cut — by an occluder at the fruit's own depth that the disparity cannot flag, or by a wrong
-boundary — and its minor axis is then not the fruit's diameter (on the simulator such outlines
+boundary — and its outline is then not the fruit's (on the simulator such outlines
 had size errors of −0.7 ± 1.2 mm against −0.2 ± 0.4 mm for the others). The detection keeps its
 row with ``diameter_mm`` NULL and the reason in ``outcome`` (:data:`FLAT_OUTLINE`), so it is
 still counted and tracked, but gives no size for the growth model.
@@ -52,6 +73,9 @@ target fruit with a round outline): size-error std 0.27 mm at ≥ 90 % seen, 0.3
 mean absolute error over the 30 day pairs: 7.6 points at 80 %, 7.9 at 70 %, 7.7 at 65 %, with
 28, 36 and 40 fruit sized on both days per pair): the larger sample helps the pairs 4–7 days
 apart (7.8 → 7.1 → 6.5) and the noise costs the 2-day ones (7.3 → 8.6 → 8.8), so 80 % stays.
+With the circle (2026-12-22, the nine seasons above, mean absolute error over 54 day pairs): 6.25
+points at 60 %, 6.30 at 65 %, 5.42 at 70 %, 5.06 at 75 %, 5.13 at 80 % (49 to 78 fruit sized on
+both days per pair); 75 % and 80 % do not differ (paired −0.06), so 80 % stays.
 """
 
 from __future__ import annotations
@@ -68,7 +92,7 @@ from smallcrop_pipelines.fruitlets.detections import FruitletDetection
 #: Side of the disparity window at the fruit centre as a share of the minor axis (at least 3 px):
 #: half the fruit, so that a few texture-less pixels at the centre do not leave it unsized.
 WINDOW_FRACTION = 0.5
-#: Fewest outline points an ellipse is fitted to.
+#: Fewest outline points an ellipse (and circle) is fitted to.
 MIN_FIT_POINTS = 6
 #: Smallest minor/major axis ratio of a sized fruit's ellipse (module docstring).
 MIN_AXIS_RATIO = 0.8
@@ -83,6 +107,15 @@ NO_DISPARITY = "no valid disparity at the fruit centre"
 FLAT_OUTLINE = "outline too flat for a fruitlet (partly hidden or cut)"
 NO_OUTLINE = "too few outline points for an ellipse"
 OCCLUDED_OUTLINE = "outline too occluded to size"
+NO_CIRCLE = "outline points fit no circle"
+#: How the diameter in px is taken from the outline (module docstring): ``"circle"`` (the default),
+#: the diameter of the circle fitted to the outline points; ``"minor_axis"``, the ellipse's minor
+#: axis (thesis §5.2.3).
+DIAMETER_FITS = ("circle", "minor_axis")
+DIAMETER_FIT = "circle"
+#: Residual scale (px) of the circle fit's soft-L1 weights: points further off the circle than
+#: this (a bump of a stalk, a neighbour's edge) count less and less.
+CIRCLE_SCALE_PX = 1.0
 
 
 @dataclass(frozen=True)
@@ -100,6 +133,9 @@ class FruitSize:
     outcome: str | None
     #: Share of the outline seen unoccluded (NaN: not measured).
     outline_seen: float = float("nan")
+    #: The width in px that ``diameter_mm`` is computed from (the fitted circle's diameter or the
+    #: minor axis, :data:`DIAMETER_FIT`; NaN: not fitted).
+    diameter_px: float = float("nan")
 
 
 def outline_points(det: FruitletDetection) -> tuple[np.ndarray, float]:
@@ -133,6 +169,50 @@ def contour_occluded(points: np.ndarray, disparity: np.ndarray, fruit_disparity_
     return occluded | (near > fruit_disparity_px + OCCLUDER_MARGIN_PX)
 
 
+def fit_circle(
+    points: np.ndarray, *, scale_px: float = CIRCLE_SCALE_PX, iterations: int = 30
+) -> tuple[float, float, float]:
+    """Geometric least-squares circle through (K, 2) ``points``: ``(cx, cy, r)`` in px.
+
+    Starts from the algebraic (Kåsa) circle and minimises the points' distances to the circle by
+    Gauss-Newton with soft-L1 weights ``1 / sqrt(1 + (residual / scale_px)²)`` (iteratively
+    reweighted), so that a few points off the fruit's edge do not pull it. NaNs when the points fit
+    no circle (fewer than three, or all on a line)."""
+    p = np.asarray(points, dtype=np.float64)
+    nan = (float("nan"),) * 3
+    if len(p) < 3:
+        return nan
+    x, y = p[:, 0], p[:, 1]
+    mx, my = x.mean(), y.mean()  # centred for conditioning
+    x, y = x - mx, y - my
+    a = np.column_stack([2 * x, 2 * y, np.ones_like(x)])
+    sol, *_ = np.linalg.lstsq(a, x * x + y * y, rcond=None)
+    cx, cy = float(sol[0]), float(sol[1])
+    r2 = float(sol[2]) + cx * cx + cy * cy
+    spread = float(np.sqrt(np.mean(x * x + y * y)))
+    if not (math.isfinite(r2) and r2 > 0):
+        return nan
+    q = np.array([cx, cy, math.sqrt(r2)])
+    for _ in range(iterations):
+        dx, dy = x - q[0], y - q[1]
+        dist = np.maximum(np.hypot(dx, dy), 1e-12)
+        res = dist - q[2]
+        w = 1.0 / np.sqrt(1.0 + (res / scale_px) ** 2)
+        jac = np.column_stack([-dx / dist, -dy / dist, -np.ones_like(dx)])
+        jw = jac * w[:, None]
+        try:
+            step = np.linalg.solve(jw.T @ jac, -jw.T @ res)
+        except np.linalg.LinAlgError:
+            return nan
+        q = q + step
+        if float(np.abs(step).max()) < 1e-6:
+            break
+    cx, cy, r = float(q[0]), float(q[1]), abs(float(q[2]))
+    if not all(map(math.isfinite, (cx, cy, r))) or r > 1e3 * max(spread, 1e-9):  # points on a line
+        return nan
+    return cx + mx, cy + my, r
+
+
 def centre_disparity(
     disparity: np.ndarray, u: float, v: float, side_px: int, mask: np.ndarray | None = None
 ) -> float:
@@ -162,10 +242,15 @@ def size_detection(
     window_fraction: float = WINDOW_FRACTION,
     min_axis_ratio: float = MIN_AXIS_RATIO,
     min_outline_seen: float = MIN_OUTLINE_SEEN,
+    diameter_fit: str = DIAMETER_FIT,
 ) -> FruitSize:
-    """Fit the ellipse and compute the diameter of one detection (see the module docstring).
+    """Fit the ellipse (and the circle) and compute the diameter of one detection (see the module
+    docstring).
 
-    ``min_outline_seen=0`` sizes every outline however much of it is hidden."""
+    ``min_outline_seen=0`` sizes every outline however much of it is hidden; ``diameter_fit`` is
+    one of :data:`DIAMETER_FITS`."""
+    if diameter_fit not in DIAMETER_FITS:
+        raise ValueError(f"diameter_fit must be one of {DIAMETER_FITS} (got {diameter_fit!r})")
     pts, correction = outline_points(det)
     seen = float("nan") if det.outline_seen is None else float(det.outline_seen)
     mask = det.full_mask(disparity.shape)
@@ -184,9 +269,15 @@ def size_detection(
         return FruitSize(u, v, nan, nan, nan, nan, nan, len(pts), NO_OUTLINE, seen)
     (u, v), (a, b), angle = cv2.fitEllipse(pts.astype(np.float32).reshape(-1, 1, 2))
     major, minor = max(a, b) + correction, min(a, b) + correction
+    width = minor if diameter_fit == "minor_axis" else 2.0 * fit_circle(pts)[2] + correction
     side = max(3, int(round(window_fraction * minor)) | 1)
     d = centre_disparity(disparity, u, v, side, mask)
+    outcome = None
     if not math.isfinite(d) or d + rig.doffs_px <= 0:
+        outcome = NO_DISPARITY
+    elif not math.isfinite(width):
+        outcome = NO_CIRCLE
+    if outcome is not None:
         return FruitSize(
             float(u),
             float(v),
@@ -196,11 +287,11 @@ def size_detection(
             d,
             float("nan"),
             len(pts),
-            NO_DISPARITY,
+            outcome,
             seen,
+            width,
         )
-    diameter = minor * rig.depth_m(d) / rig.fx * 1000.0
-    outcome = None
+    diameter = width * rig.depth_m(d) / rig.fx * 1000.0
     if math.isfinite(seen) and seen < min_outline_seen:
         diameter = float("nan")
         outcome = f"{OCCLUDED_OUTLINE}: {100 * seen:.0f} % seen < {100 * min_outline_seen:.0f} %"
@@ -218,6 +309,7 @@ def size_detection(
         len(pts),
         outcome,
         seen,
+        width,
     )
 
 
@@ -231,6 +323,7 @@ def size_record(det: FruitletDetection, size: FruitSize) -> dict[str, object]:
         "v_px": size.v_px,
         "major_px": size.major_px,
         "minor_px": size.minor_px,
+        "diameter_px": size.diameter_px if math.isfinite(size.diameter_px) else None,
         "disparity_px": size.disparity_px,
         "diameter_mm": size.diameter_mm if math.isfinite(size.diameter_mm) else None,
         "outcome": size.outcome,
