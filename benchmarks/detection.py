@@ -1,10 +1,12 @@
 """Classical fruitlet detector benchmark: recall, precision, sizing and speed, without Dagster.
 
 Run ``.venv/bin/python benchmarks/detection.py [--seeds 101,202] [--clusters 6] [--days 2]
-[--compare] [--limit N] [--explain] [--growth] [--min-outline-seen F] [--diameter-fit FIT]``. Per seed it
+[--compare] [--limit N] [--explain] [--growth] [--min-outline-seen F] [--diameter-fit FIT]
+[--encoding E]``. Per seed it
 
 1. simulates a small season (:func:`smallcrop_pipelines.sim.season.simulate_fruitlet_season`,
-   1440×1080, one capture per cluster per day; ``--days 2`` gives the thesis' days 1 and 8) and
+   1440×1080, one capture per cluster per day; ``--days 2`` gives the thesis' days 1 and 8;
+   ``--encoding srgb``: the same scenes stored as a camera's sRGB images) and
    caches the captures, their SGBM disparities and cluster tags under ``/tmp/det_cache/`` (so a
    second run only segments);
 2. per capture runs the in-process chain of the fruitlet pipeline: the left image
@@ -52,6 +54,7 @@ import pandas as pd
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from smallcrop_pipelines.capture.rig import linear_rgb, normalise_encoding  # noqa: E402
 from smallcrop_pipelines.evaluation.fruitlets import (  # noqa: E402
     BUDGET_STEPS,
     _clean_sizes,
@@ -86,8 +89,11 @@ def _days(n: int) -> list[str]:
     return list(DAYS[:n])
 
 
-def prepare(seed: int, clusters: int, n_days: int) -> tuple[Path, list[dict]]:
-    """Simulate (once) and return the cache folder and its per-capture records."""
+def prepare(
+    seed: int, clusters: int, n_days: int, encoding: str | float = "linear"
+) -> tuple[Path, list[dict]]:
+    """Simulate (once) and return the cache folder and its per-capture records (``encoding``: the
+    images', ``simulate_fruitlet_season``'s; the same scenes for every encoding)."""
     from smallcrop_pipelines.assets.stereo import StereoConfig
     from smallcrop_pipelines.fruitlets.tags import cluster_tag, detect_tags
     from smallcrop_pipelines.resources.cameras import ReplayStereoCamera
@@ -97,12 +103,19 @@ def prepare(seed: int, clusters: int, n_days: int) -> tuple[Path, list[dict]]:
     stereo = StereoConfig()  # the pipeline's own search range for fruitlet captures
     distance, tolerance = stereo.working_distance_m("fruitlets"), stereo.depth_tolerance("fruitlets")
     folder = CACHE / f"s{seed}_c{clusters}_d{n_days}_w{distance:g}_t{tolerance:g}"
+    if encoding != "linear":
+        folder = folder.with_name(f"{folder.name}_e{encoding}")
     done = folder / "done"
     if not done.exists():
         folder.mkdir(parents=True, exist_ok=True)
         t0 = time.perf_counter()
         simulate_fruitlet_season(
-            folder / "captures", folder / "truth", n_clusters=clusters, days=_days(n_days), seed=seed
+            folder / "captures",
+            folder / "truth",
+            n_clusters=clusters,
+            days=_days(n_days),
+            seed=seed,
+            encoding=encoding,
         )
         camera = ReplayStereoCamera(root=str(folder / "captures"))
         sgbm = SgbmDisparity()
@@ -170,7 +183,8 @@ def run(segment, records: list[dict], **sizing) -> tuple[pd.DataFrame, list[floa
     rows, times = [], []
     for rec in records:
         t0 = time.perf_counter()
-        fruits = segment(rec["left"], rec["disparity"], rec["rig"], rec["tag"])
+        light = linear_rgb(rec["left"], rec["rig"].encoding)  # as ClassicalSegmenter.segment does
+        fruits = segment(light, rec["disparity"], rec["rig"], rec["tag"])
         times.append(time.perf_counter() - t0)
         for i, f in enumerate(fruits):
             det = f.detection
@@ -412,10 +426,19 @@ def main(argv: list[str] | None = None) -> int:
         help="what the diameter in px is taken from (sizing.DIAMETER_FIT)",
     )
     ap.add_argument(
+        "--encoding",
+        default="linear",
+        help="the simulated images' encoding (simulate_fruitlet_season's: linear, srgb or a gamma)",
+    )
+    ap.add_argument(
         "--growth", action="store_true", help="the abscise percent with perfect association and class"
     )
     args = ap.parse_args(argv)
     seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
+    try:
+        encoding = normalise_encoding(args.encoding)
+    except ValueError as exc:
+        ap.error(f"--encoding {exc}")
     if FORBIDDEN & set(seeds):
         ap.error("seeds 52021 and 9000-9199 are held out; use development seeds")
 
@@ -433,7 +456,7 @@ def main(argv: list[str] | None = None) -> int:
     baseline = None
     print(HEADER)
     for seed in seeds:
-        folder, records = prepare(seed, args.clusters, args.days)
+        folder, records = prepare(seed, args.clusters, args.days, encoding)
         records = records[: args.limit] if args.limit else records
         truth, _ = load_truth(folder / "truth")
         keep = {(r["day"], r["capture"]) for r in records}

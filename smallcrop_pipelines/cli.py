@@ -57,6 +57,12 @@ def _parser() -> argparse.ArgumentParser:
         p.add_argument("--seed", type=int, default=0)
         if kind == "fruitlets":
             p.add_argument("--days", default=None)
+            p.add_argument(
+                "--encoding",
+                default="linear",
+                help="how the images are stored: linear (default, the renderer's values), srgb, "
+                "or a gamma in [1, 3] (rig.yaml's encoding; the same scenes otherwise)",
+            )
         else:
             p.add_argument("--frames", type=int, default=None)
     scene = sim_sub.add_parser("scene", help="a random plant scene (scene.yaml + meshes)")
@@ -341,13 +347,20 @@ def _season_days(text: str | None, command: str) -> list:
 
 
 def cmd_simulate_fruitlets(args: argparse.Namespace) -> int:
-
+    from smallcrop_pipelines.capture.rig import normalise_encoding
     from smallcrop_pipelines.sim.season import simulate_fruitlet_season
 
     days = _season_days(args.days, "simulate fruitlets")
     clusters = 4 if args.clusters is None else args.clusters
     start = time.perf_counter()
-    written = simulate_fruitlet_season(args.out, args.truth, n_clusters=clusters, days=days, seed=args.seed)
+    try:
+        encoding = normalise_encoding(args.encoding)
+    except ValueError as exc:
+        print(f"smallcrop: simulate fruitlets: --encoding {exc}", file=sys.stderr)
+        return 2
+    written = simulate_fruitlet_season(
+        args.out, args.truth, n_clusters=clusters, days=days, seed=args.seed, encoding=encoding
+    )
     print(
         f"wrote {len(written)} capture(s) of {clusters} cluster(s) over {len(days)} day(s) under {args.out} "
         f"(truth in {Path(args.truth) / 'fruitlets.csv'}) in {time.perf_counter() - start:.0f} s"

@@ -155,3 +155,5 @@ def test_simulate_fruitlets_writes_the_contract_layout(tmp_path, capsys):
     assert header == "day,capture,fruit_id,tag_id,in_cluster,u_px,v_px,diameter_mm,visible_fraction"
     assert main([*argv, "--days", "May 1"]) == 2
     assert "--days must be YYYY-MM-DD" in capsys.readouterr().err
+    assert main([*argv, "--encoding", "log"]) == 2
+    assert "--encoding must be one of srgb, linear" in capsys.readouterr().err

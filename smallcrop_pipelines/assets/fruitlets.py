@@ -119,7 +119,7 @@ def _overlay(image: np.ndarray, detections: list[FruitletDetection], tag: TagDet
 
 @capture_asset(
     group_name=GROUP,
-    code_version="1",
+    code_version="2",
     deps=[cluster_tags, disparities],
     kinds={"zarr"},
 )

@@ -10,10 +10,19 @@ Two value objects:
 
 Loading validates every field and raises :class:`~smallcrop_pipelines.errors.InputError`
 naming the file and the field (``rig.yaml: baseline_m: must be > 0 (got 0.0)``).
+
+Both carry the images' ``encoding`` (optional field, default ``srgb``): how the 8-bit values
+relate to the light that reached the sensor. Cameras write sRGB-encoded images (values roughly
+the light's 1/2.2 power); ``linear`` says the values are proportional to the light (the
+project's simulator writes such images); a number γ says the values are the light's 1/γ power.
+Stages whose cues assume light proportional to the values (the classical fruitlet segmenter's
+shading-invariant colour, its limb darkening) see :func:`linear_rgb` of the image; the others
+(stereo matching, tags) see the image as stored.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,6 +35,9 @@ from smallcrop_pipelines.errors import InputError
 from smallcrop_pipelines.validation import is_rotation, load_yaml_mapping, matrix, number
 
 RIG_FILENAME = "rig.yaml"
+#: The named ``encoding`` values (a number γ, 1 ≤ γ ≤ 3, is a pure power law).
+ENCODINGS = ("srgb", "linear")
+DEFAULT_ENCODING = "srgb"
 
 
 @dataclass(frozen=True)
@@ -38,6 +50,7 @@ class StereoRig:
         cx, cy: left principal point in px.
         cx_right: right principal point (x) in px; ``cx_right - cx`` is Middlebury's ``doffs``.
         baseline_m: distance between the optical centres in metres.
+        encoding: the images' encoding (module docstring): ``"srgb"``, ``"linear"`` or a γ.
     """
 
     width: int
@@ -48,6 +61,7 @@ class StereoRig:
     cy: float
     cx_right: float
     baseline_m: float
+    encoding: str | float = DEFAULT_ENCODING
 
     @property
     def doffs_px(self) -> float:
@@ -79,6 +93,7 @@ class StereoRig:
             "cy": float(self.cy),
             "cx_right": float(self.cx_right),
             "baseline_m": float(self.baseline_m),
+            "encoding": self.encoding,
         }
 
 
@@ -92,6 +107,7 @@ class UnrectifiedRig:
         dist_left, dist_right: (5,) float64 distortion ``k1, k2, p1, p2, k3``.
         R: (3, 3) rotation of the right camera w.r.t. the left (OpenCV ``stereoCalibrate``).
         T: (3,) translation in metres, same convention (``x_right = R @ x_left + T``).
+        encoding: the images' encoding (module docstring).
     """
 
     width: int
@@ -102,6 +118,7 @@ class UnrectifiedRig:
     dist_right: np.ndarray
     R: np.ndarray
     T: np.ndarray
+    encoding: str | float = DEFAULT_ENCODING
 
     @property
     def baseline_m(self) -> float:
@@ -118,12 +135,17 @@ class UnrectifiedRig:
             "right": {"K": self.K_right.tolist(), "dist": self.dist_right.tolist()},
             "R": self.R.tolist(),
             "T": self.T.tolist(),
+            "encoding": self.encoding,
         }
 
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, UnrectifiedRig):
             return NotImplemented
-        return (self.width, self.height) == (other.width, other.height) and all(
+        return (self.width, self.height, self.encoding) == (
+            other.width,
+            other.height,
+            other.encoding,
+        ) and all(
             np.array_equal(a, b)
             for a, b in zip(
                 (self.K_left, self.dist_left, self.K_right, self.dist_right, self.R, self.T),
@@ -183,6 +205,7 @@ def rig_from_dict(data: Any, path: str | Path = RIG_FILENAME) -> Rig:
     rectified = data.get("rectified", True)
     if not isinstance(rectified, bool):
         raise InputError(path, "rectified", f"must be true or false (got {rectified!r})")
+    encoding = _encoding(path, data.get("encoding", DEFAULT_ENCODING))
     if rectified:
         for field in ("fx", "fy", "cx", "cy", "baseline_m"):
             if field not in data:
@@ -195,7 +218,7 @@ def rig_from_dict(data: Any, path: str | Path = RIG_FILENAME) -> Rig:
         baseline = number(path, "baseline_m", data["baseline_m"], positive=True)
         if baseline > 10:
             raise InputError(path, "baseline_m", f"must be in metres (got {baseline}; mm?)")
-        return StereoRig(width, height, fx, fy, cx, cy, cx_right, baseline)
+        return StereoRig(width, height, fx, fy, cx, cy, cx_right, baseline, encoding)
     for field in ("left", "right", "R", "T"):
         if field not in data:
             raise InputError(path, field, "missing")
@@ -207,7 +230,67 @@ def rig_from_dict(data: Any, path: str | Path = RIG_FILENAME) -> Rig:
     T = matrix(path, "T", np.asarray(data["T"], dtype=object).ravel().tolist(), (3,))  # noqa: N806
     if not 0 < np.linalg.norm(T) <= 10:
         raise InputError(path, "T", f"baseline |T| must be > 0 and in metres (got {np.linalg.norm(T)})")
-    return UnrectifiedRig(width, height, K_left, dist_left, K_right, dist_right, R, T)
+    return UnrectifiedRig(width, height, K_left, dist_left, K_right, dist_right, R, T, encoding)
+
+
+def normalise_encoding(value: Any) -> str | float:
+    """A valid ``encoding``: one of :data:`ENCODINGS` (any case) or a γ in [1, 3], a number or
+    its text (1 is ``"linear"``). Raises ValueError otherwise."""
+    if isinstance(value, str) and value.strip().lower() in ENCODINGS:
+        return value.strip().lower()
+    if isinstance(value, str):
+        try:
+            value = float(value)
+        except ValueError:
+            pass
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        gamma = float(value)
+        if math.isfinite(gamma) and 1.0 <= gamma <= 3.0:
+            return "linear" if gamma == 1.0 else gamma
+    raise ValueError(f"must be one of {', '.join(ENCODINGS)} or a gamma in [1, 3] (got {value!r})")
+
+
+def _encoding(path: Path, value: Any) -> str | float:
+    try:
+        return normalise_encoding(value)
+    except ValueError as exc:
+        raise InputError(path, "encoding", str(exc)) from None
+
+
+@functools.lru_cache(maxsize=16)
+def _lut(encoding: str | float, decode: bool) -> np.ndarray:
+    """256-entry uint8 table from encoded values to light (``decode``) or back."""
+    v = np.arange(256, dtype=np.float64) / 255.0
+    if encoding == "srgb":
+        if decode:
+            out = np.where(v <= 0.04045, v / 12.92, ((v + 0.055) / 1.055) ** 2.4)
+        else:
+            out = np.where(v <= 0.0031308, 12.92 * v, 1.055 * v ** (1 / 2.4) - 0.055)
+    else:
+        out = v ** (float(encoding) if decode else 1.0 / float(encoding))
+    return np.clip(np.rint(out * 255.0), 0, 255).astype(np.uint8)
+
+
+def _through(image: np.ndarray, encoding: str | float, decode: bool) -> np.ndarray:
+    if encoding == "linear":
+        return image
+    if image.dtype != np.uint8:
+        raise ValueError(f"needs a uint8 image (got {image.dtype})")
+    return _lut(normalise_encoding(encoding), decode)[image]
+
+
+def linear_rgb(image: np.ndarray, encoding: str | float) -> np.ndarray:
+    """``image`` (uint8) with values proportional to the light (0–255), by its ``encoding``
+    (module docstring); the image itself when it is ``linear``. 8-bit, as the stages that read it
+    expect: the darkest sRGB values (below ~13) all become 0–1, which those stages treat as black
+    anyway."""
+    return _through(image, encoding, decode=True)
+
+
+def encoded_rgb(image: np.ndarray, encoding: str | float) -> np.ndarray:
+    """The inverse of :func:`linear_rgb`: a uint8 image of values proportional to the light, as a
+    camera writing ``encoding`` would store it (the simulator's ``encoding`` option)."""
+    return _through(image, encoding, decode=False)
 
 
 def load_rig(path: str | Path) -> Rig:

@@ -19,7 +19,7 @@ import dagster as dg
 import numpy as np
 from pydantic import Field, PrivateAttr
 
-from smallcrop_pipelines.capture.rig import StereoRig
+from smallcrop_pipelines.capture.rig import StereoRig, linear_rgb
 from smallcrop_pipelines.fruitlets.detections import FruitletDetection
 from smallcrop_pipelines.fruitlets.tags import TagDetection
 
@@ -62,7 +62,9 @@ def check_inputs(image: np.ndarray, disparity: np.ndarray, rig: StereoRig) -> No
 class ClassicalSegmenter(FruitletSegmenter):
     """Blob detection at physical scales + star-shaped boundaries + 3-D cluster grouping
     (:func:`~smallcrop_pipelines.fruitlets.classical.segment_fruitlets`). Its detections carry
-    their unoccluded outline as ``fit_points`` for the sizing stage."""
+    their unoccluded outline as ``fit_points`` for the sizing stage. It segments
+    :func:`~smallcrop_pipelines.capture.rig.linear_rgb` of the image, by the rig's ``encoding``
+    (its colour and shading cues assume values proportional to the light)."""
 
     min_diameter_mm: float = Field(default=3.0, description="Smallest fruitlet diameter searched (mm).")
     max_diameter_mm: float = Field(default=40.0, description="Largest fruitlet diameter searched (mm).")
@@ -87,7 +89,8 @@ class ClassicalSegmenter(FruitletSegmenter):
         from smallcrop_pipelines.fruitlets.classical import segment_fruitlets
 
         check_inputs(image, disparity, rig)
-        return [f.detection for f in segment_fruitlets(image, disparity, rig, tag, self.params())]
+        light = linear_rgb(image, rig.encoding)  # its cues assume values proportional to the light
+        return [f.detection for f in segment_fruitlets(light, disparity, rig, tag, self.params())]
 
     def describe(self) -> dict[str, Any]:
         import dataclasses

@@ -193,7 +193,7 @@ class CameraSpec:
 
     @property
     def rig(self) -> StereoRig:
-        """The rectified rig of this camera (``cx_right == cx``)."""
+        """The rectified rig of this camera (``cx_right == cx``; ``encoding`` linear)."""
         return StereoRig(
             int(self.width),
             int(self.height),
@@ -203,6 +203,7 @@ class CameraSpec:
             float(self.cy),
             float(self.cx),
             float(self.baseline_m),
+            "linear",  # the renderer's values are proportional to the light (no tone curve)
         )
 
     @property
@@ -212,7 +213,7 @@ class CameraSpec:
 
     def to_dict(self) -> dict[str, Any]:
         """The ``camera:`` mapping of scene.yaml: the rig's fields (no ``cx_right``) plus depth noise."""
-        rig = {k: v for k, v in self.rig.to_dict().items() if k != "cx_right"}
+        rig = {k: v for k, v in self.rig.to_dict().items() if k not in ("cx_right", "encoding")}
         return {**rig, "depth_noise_m": float(self.depth_noise_m)}
 
 

@@ -57,7 +57,7 @@ import numpy as np
 import yaml
 
 from smallcrop_pipelines.capture.frames import write_image
-from smallcrop_pipelines.capture.rig import save_rig
+from smallcrop_pipelines.capture.rig import encoded_rgb, normalise_encoding, save_rig
 from smallcrop_pipelines.sim.apriltag import N_IDS
 from smallcrop_pipelines.sim.generate import (
     _Builder,
@@ -597,6 +597,7 @@ def simulate_fruitlet_season(
     width: int = 1440,
     height: int = 1080,
     levels: SeasonLevels = DEFAULT_LEVELS,
+    encoding: str | float = "linear",
 ) -> list[Path]:
     """Write a simulated fruitlet season (see the module docstring) and its truth.
 
@@ -608,6 +609,10 @@ def simulate_fruitlet_season(
         seed: same seed -> byte-identical files.
         width, height: image size in px (``fx`` scales with ``width``).
         levels: wind, falls and occlusion (:class:`SeasonLevels`; default: the simulator's).
+        encoding: how the images are stored (``rig.yaml``'s ``encoding``): ``"linear"`` (the
+            renderer's values, proportional to the light), or ``"srgb"`` / a γ, the renderer's
+            8-bit values put through that camera curve
+            (:func:`~smallcrop_pipelines.capture.rig.encoded_rgb`; the same scenes otherwise).
 
     Returns:
         The capture folders, day by day, in capture-name order.
@@ -616,18 +621,19 @@ def simulate_fruitlet_season(
     r, t = root.resolve(), truth_dir.resolve()
     if r == t or t.is_relative_to(r) or r.is_relative_to(t):
         raise ValueError(f"truth_dir {truth_dir} must lie outside the capture root {root} (and vice versa)")
+    encoding = normalise_encoding(encoding)
     camera = default_camera(width, height)
     day_list, plants, tag_ids = _plants(n_clusters, days, seed, camera, levels)
     root.mkdir(parents=True, exist_ok=True)
     truth_dir.mkdir(parents=True, exist_ok=True)
-    save_rig(camera.rig, root / "rig.yaml")
+    save_rig(replace(camera.rig, encoding=encoding), root / "rig.yaml")
     folders: list[Path] = []
     rows: list[list[object]] = []
     for cap in _captures(plants, day_list, seed, levels):
         folder = root / "fruitlets" / cap.day / cap.capture
         folder.mkdir(parents=True, exist_ok=True)
-        write_image(folder / "left.png", cap.view.left)
-        write_image(folder / "right.png", cap.view.right)
+        write_image(folder / "left.png", encoded_rgb(cap.view.left, encoding))
+        write_image(folder / "right.png", encoded_rgb(cap.view.right, encoding))
         meta = {"source": "smallcrop simulator (fruitlet season)", "day": cap.day}
         (folder / "meta.yaml").write_text(yaml.safe_dump(meta, sort_keys=True), encoding="utf-8")
         folders.append(folder)

@@ -94,6 +94,7 @@ def _stereo_rectify(rig: UnrectifiedRig) -> tuple[np.ndarray, np.ndarray, np.nda
         cy=float(P1[1, 2]),
         cx_right=float(P2[0, 2]),
         baseline_m=float(-P2[0, 3] / P2[0, 0]),
+        encoding=rig.encoding,
     )
     return R1, R2, P1, P2, rect
 

@@ -11,7 +11,9 @@ import yaml
 from smallcrop_pipelines.capture.rig import (
     StereoRig,
     UnrectifiedRig,
+    encoded_rgb,
     find_rig_file,
+    linear_rgb,
     load_rig,
     rig_from_dict,
     save_rig,
@@ -145,3 +147,39 @@ def test_no_rig_up_to_root_is_an_error(tmp_path):
     (tmp_path / "rig.yaml").write_text(yaml.safe_dump(RECTIFIED))  # above the root: must not be used
     with pytest.raises(InputError, match="no rig.yaml"):
         find_rig_file(frame, root)
+
+
+@pytest.mark.parametrize(
+    ("value", "parsed"),
+    [(None, "srgb"), ("sRGB", "srgb"), ("linear", "linear"), (2.2, 2.2), ("1.8", 1.8), (1, "linear")],
+)
+def test_the_encoding_is_optional_srgb_by_default_and_round_trips(tmp_path, value, parsed):
+    data = dict(RECTIFIED) if value is None else {**RECTIFIED, "encoding": value}
+    rig = rig_from_dict(data)
+    assert rig.encoding == parsed
+    assert load_rig(save_rig(rig, tmp_path / "rig.yaml")) == rig
+    un = rig_from_dict(unrectified_dict() if value is None else {**unrectified_dict(), "encoding": value})
+    assert un.encoding == parsed and load_rig(save_rig(un, tmp_path / "un.yaml")) == un
+
+
+@pytest.mark.parametrize("value", ["gamma", 0.5, 4.0, True, [2.2], float("nan")])
+def test_an_absurd_encoding_names_the_field(value):
+    with pytest.raises(InputError, match="encoding"):
+        rig_from_dict({**RECTIFIED, "encoding": value})
+
+
+def test_linear_rgb_undoes_the_srgb_curve_and_leaves_linear_images_alone():
+    image = np.array([[[0, 13, 128], [188, 255, 64]]], dtype=np.uint8)
+    assert linear_rgb(image, "linear") is image
+    lin = linear_rgb(image, "srgb")
+    assert lin.dtype == np.uint8 and lin.shape == image.shape
+    # sRGB 188 is half the light; 128 about a fifth; 255 and 0 stay
+    assert lin[0, 1, 0] == 128 and lin[0, 0, 2] == 55 and lin[0, 1, 1] == 255 and lin[0, 0, 0] == 0
+    assert linear_rgb(image, 2.0)[0, 0, 2] == round(255 * (128 / 255) ** 2)
+    with pytest.raises(ValueError, match="uint8"):
+        linear_rgb(image.astype(np.float32), "srgb")
+    # encoded_rgb is its inverse, up to the 8-bit steps of the darkest values
+    ramp = np.arange(256, dtype=np.uint8).reshape(16, 16)
+    for enc in ("srgb", 2.2):
+        back = linear_rgb(encoded_rgb(ramp, enc), enc).astype(int)
+        assert np.abs(back - ramp)[ramp >= 20].max() <= 1

@@ -517,3 +517,38 @@ def test_a_fruit_cut_by_a_leaf_at_its_depth_is_found_on_its_round_arc():
     found = segment_fruitlets(image, disparity, RIG, tag, params=strict, explain=log)
     assert not any(np.hypot(*(f.centre_px - [300, 170])) < 2 for f in found)
     assert any(e["stage"] == "arc without a sphere's shading" and e["limb_ratio"] > 0.5 for e in log)
+
+
+def _srgb_encoded(image):
+    """The image as a camera would write it: linear values put through the sRGB curve."""
+    v = image.astype(np.float64) / 255.0
+    enc = np.where(v <= 0.0031308, 12.92 * v, 1.055 * v ** (1 / 2.4) - 0.055)
+    return np.clip(np.rint(enc * 255.0), 0, 255).astype(np.uint8)
+
+
+def test_the_segmenter_resource_decodes_the_rigs_encoding_so_an_srgb_capture_segments_as_the_linear_one():
+    from dataclasses import replace
+
+    from smallcrop_pipelines.resources.segmentation import ClassicalSegmenter
+
+    image, disparity, tag = _scene([((300, 170), 0.003), ((360, 200), 0.004), ((250, 250), 0.0035)])
+    seg = ClassicalSegmenter()
+    linear = seg.segment(image, disparity, replace(RIG, encoding="linear"), tag)
+    srgb = seg.segment(_srgb_encoded(image), disparity, replace(RIG, encoding="srgb"), tag)
+    assert len(linear) == 3 and len(srgb) == len(linear)
+    # why: the shading-invariant features' steps shrink under the sRGB curve (log brightness by
+    # ~1/2.4) and come back when it is undone
+    from smallcrop_pipelines.capture.rig import linear_rgb
+    from smallcrop_pipelines.fruitlets.classical import _shading_invariant
+
+    def brightness_step(img):
+        f = _shading_invariant(img, disparity)[..., 2]
+        return float(f[170, 300] - f[100, 420])  # fruit centre minus the card
+
+    step = brightness_step(image)
+    assert brightness_step(_srgb_encoded(image)) < 0.7 * step
+    assert brightness_step(linear_rgb(_srgb_encoded(image), "srgb")) == pytest.approx(step, rel=0.05)
+    for a, b in zip(linear, srgb, strict=True):
+        sa, sb = size_detection(a, disparity, RIG), size_detection(b, disparity, RIG)
+        assert abs(sa.u_px - sb.u_px) < 0.5 and abs(sa.v_px - sb.v_px) < 0.5
+        assert sb.diameter_mm == pytest.approx(sa.diameter_mm, rel=0.03)

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from smallcrop_pipelines.capture.frames import load_frame, read_image
-from smallcrop_pipelines.capture.rig import load_rig
+from smallcrop_pipelines.capture.rig import encoded_rgb, load_rig
 from smallcrop_pipelines.sim import season as season_mod
 from smallcrop_pipelines.sim.apriltag import make_detector
 from smallcrop_pipelines.sim.generate import default_camera
@@ -60,6 +60,25 @@ def test_deterministic(season, tmp_path):
     # another seed: another season
     simulate_fruitlet_season(tmp_path / "r2", tmp_path / "t2", **{**KW, "seed": 2, "days": DAYS[:1]})
     assert (tmp_path / "t2" / "fruitlets.csv").read_bytes() != (base / "truth" / "fruitlets.csv").read_bytes()
+
+
+def test_an_encoded_season_is_the_linear_one_through_the_camera_curve_and_says_so(season, tmp_path):
+    base, _ = season
+    kw = {**KW, "n_clusters": 1, "days": DAYS[:1]}
+    lin, enc = tmp_path / "lin", tmp_path / "enc"
+    simulate_fruitlet_season(lin / "root", lin / "truth", **kw)
+    simulate_fruitlet_season(enc / "root", enc / "truth", **kw, encoding="sRGB")
+    assert load_rig(base / "root" / "rig.yaml").encoding == "linear"
+    assert load_rig(lin / "root" / "rig.yaml").encoding == "linear"
+    assert load_rig(enc / "root" / "rig.yaml").encoding == "srgb"
+    for side in ("left.png", "right.png"):
+        linear = read_image(lin / "root" / "fruitlets" / DAYS[0].isoformat() / "c000" / side)
+        encoded = read_image(enc / "root" / "fruitlets" / DAYS[0].isoformat() / "c000" / side)
+        assert np.array_equal(encoded, encoded_rgb(linear, "srgb"))
+        assert encoded.mean() > linear.mean() + 10  # the curve lifts the darks
+    assert (enc / "truth" / "fruitlets.csv").read_bytes() == (lin / "truth" / "fruitlets.csv").read_bytes()
+    with pytest.raises(ValueError, match="gamma"):
+        simulate_fruitlet_season(tmp_path / "r3", tmp_path / "t3", **kw, encoding="log")
 
 
 def test_layout_matches_contract(season):

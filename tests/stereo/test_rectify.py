@@ -72,6 +72,12 @@ class TestRectifiedRig:
         with pytest.raises(ValueError, match="rig"):
             rectified_rig({"fx": 1.0})
 
+    def test_the_images_encoding_is_kept_through_rectification(self):
+        from dataclasses import replace
+
+        assert rectified_rig(raw_rig()).encoding == "srgb"
+        assert rectified_rig(replace(raw_rig(), encoding=2.2)).encoding == 2.2
+
     def test_right_camera_on_the_left_is_rejected(self):
         with pytest.raises(ValueError, match=r"rig\.T.*swap"):
             rectification_for(raw_rig(np.array([0.06, 0.001, 0.0])))
