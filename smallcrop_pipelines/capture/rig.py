@@ -272,11 +272,12 @@ def _lut(encoding: str | float, decode: bool) -> np.ndarray:
 
 
 def _through(image: np.ndarray, encoding: str | float, decode: bool) -> np.ndarray:
+    encoding = normalise_encoding(encoding)
     if encoding == "linear":
         return image
     if image.dtype != np.uint8:
         raise ValueError(f"needs a uint8 image (got {image.dtype})")
-    return _lut(normalise_encoding(encoding), decode)[image]
+    return _lut(encoding, decode)[image]
 
 
 def linear_rgb(image: np.ndarray, encoding: str | float) -> np.ndarray:

@@ -170,7 +170,9 @@ def test_an_absurd_encoding_names_the_field(value):
 
 def test_linear_rgb_undoes_the_srgb_curve_and_leaves_linear_images_alone():
     image = np.array([[[0, 13, 128], [188, 255, 64]]], dtype=np.uint8)
-    assert linear_rgb(image, "linear") is image
+    assert linear_rgb(image, "linear") is image and linear_rgb(image, "Linear") is image
+    with pytest.raises(ValueError, match="gamma"):
+        linear_rgb(image, "log")
     lin = linear_rgb(image, "srgb")
     assert lin.dtype == np.uint8 and lin.shape == image.shape
     # sRGB 188 is half the light; 128 about a fifth; 255 and 0 stay
