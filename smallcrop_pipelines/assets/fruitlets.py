@@ -29,6 +29,7 @@ from smallcrop_pipelines.assets.batch import CaptureOutput, materialize_captures
 from smallcrop_pipelines.assets.captures import capture_asset
 from smallcrop_pipelines.assets.metadata import markdown_table, preview, timed
 from smallcrop_pipelines.assets.stereo import _rig_of, disparities, rectified_frames
+from smallcrop_pipelines.capture.rig import linear_rgb
 from smallcrop_pipelines.errors import InputError
 from smallcrop_pipelines.fruitlets.association import CaptureObservation, build_tracks
 from smallcrop_pipelines.fruitlets.centres import depth_supports, fruit_centres_tag, half_window_of
@@ -351,7 +352,10 @@ def _observation(
         x0, y0, x1, y1 = window or (0, 0, rig.width, rig.height)
         part = ((y0, y1), (x0, x1))
         extra |= {
-            "image": arrays.read_window("rectified_frames", capture_key, "left", part),
+            # decoded to linear light, as the simulator's images the networks were trained on
+            "image": linear_rgb(
+                arrays.read_window("rectified_frames", capture_key, "left", part), rig.encoding
+            ),
             "disparity": arrays.read_window("disparities", capture_key, "disparity_px", part),
             "tag": tag,
             "pixel_offset": (x0, y0),
@@ -407,7 +411,7 @@ def season_tracks(
     return frame
 
 
-@dg.asset(group_name=GROUP, code_version="2", deps=[fruitlet_sizes], pool="duckdb_writer", kinds={"duckdb"})
+@dg.asset(group_name=GROUP, code_version="3", deps=[fruitlet_sizes], pool="duckdb_writer", kinds={"duckdb"})
 def fruitlet_tracks(
     context: dg.AssetExecutionContext,
     association: FruitletAssociator,

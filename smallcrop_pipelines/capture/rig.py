@@ -16,8 +16,9 @@ relate to the light that reached the sensor. Cameras write sRGB-encoded images (
 the light's 1/2.2 power); ``linear`` says the values are proportional to the light (the
 project's simulator writes such images); a number γ says the values are the light's 1/γ power.
 Stages whose cues assume light proportional to the values (the classical fruitlet segmenter's
-shading-invariant colour, its limb darkening) see :func:`linear_rgb` of the image; the others
-(stereo matching, tags) see the image as stored.
+shading-invariant colour, its limb darkening; the association network, trained on the
+simulator's linear images) see :func:`linear_rgb` of the image; the others (stereo matching,
+tags, the Mask R-CNN backend) see the image as stored.
 """
 
 from __future__ import annotations

@@ -63,9 +63,9 @@ def test_every_capture_has_an_outcome_and_bad_ones_fail_alone(season):
     assert (generic.drop(index=f"fruitlets/{DAYS[1]}/broken")["status"] == "ok").all()
 
 
-def test_sizes_are_close_to_the_truth(season):
-    _, out, _, _, truth_rows = season
-    sizes = TableStore(out / "smallcrop.duckdb").read("fruitlet_sizes")
+def _found_and_errors(sizes, truth_rows):
+    """Target fruit (in-cluster, at least half visible), how many a detection is on, and the size
+    errors of those sized."""
     errors, found, targets = [], 0, 0
     for t in truth_rows:
         if t["in_cluster"] != "true" or float(t["visible_fraction"]) < 0.5:
@@ -81,6 +81,13 @@ def test_sizes_are_close_to_the_truth(season):
             found += 1
             if np.isfinite(mine["diameter_mm"].iloc[k]):
                 errors.append(mine["diameter_mm"].iloc[k] - float(t["diameter_mm"]))
+    return found, targets, np.asarray(errors)
+
+
+def test_sizes_are_close_to_the_truth(season):
+    _, out, _, _, truth_rows = season
+    sizes = TableStore(out / "smallcrop.duckdb").read("fruitlet_sizes")
+    found, targets, errors = _found_and_errors(sizes, truth_rows)
     assert targets >= 4
     assert found / targets >= 0.75
     # half-resolution images (fruit ~15 px across): typical errors well under a millimetre; a rare
@@ -190,3 +197,33 @@ def test_the_benchmark_compares_the_associators_on_the_stored_season(season):
     assert float(cells[1][6]) == pytest.approx(
         10.0 / 4, abs=0.01
     )  # the default's own: the wall time / captures
+
+
+def test_the_same_season_stored_as_srgb_finds_and_sizes_the_fruit_as_the_linear_one(season, tmp_path):
+    """rig.yaml's encoding reaches the stages that decode it (the stored rig says srgb), and an
+    sRGB capture gives what the simulator's linear one gives — up to borderline detections, which
+    the 8-bit round trip through the curve can flip (it coarsens the brightest values). On fruit
+    this small the undecoded images find as many (their sizes are worse); what decoding is worth
+    on full-size captures is in BENCHMARKS.md (*Classical detector alone*)."""
+    from smallcrop_pipelines.assets.stereo import _rig_of
+    from smallcrop_pipelines.resources.stores import stores_for_out
+
+    _, out, _, _, truth_rows = season
+    root = tmp_path / "captures"
+    simulate_fruitlet_season(
+        root, tmp_path / "truth", n_clusters=2, days=DAYS, seed=5, width=720, height=540, encoding="srgb"
+    )
+    summary, result = run_fruitlets(root, tmp_path / "out", progress=lambda _: None)
+    assert result.success and not summary.failed
+    linear = _found_and_errors(TableStore(out / "smallcrop.duckdb").read("fruitlet_sizes"), truth_rows)
+    srgb = _found_and_errors(
+        TableStore(tmp_path / "out" / "smallcrop.duckdb").read("fruitlet_sizes"), truth_rows
+    )
+    assert srgb[1] == linear[1] >= 4 and srgb[0] >= linear[0] - 1
+    assert len(srgb[2]) >= len(linear[2]) - 1 and np.median(np.abs(srgb[2])) < 0.8
+    tracks = TableStore(tmp_path / "out" / "smallcrop.duckdb").read("fruitlet_tracks")
+    assert (tracks.groupby("track_id")["day"].nunique() == 2).any()
+    arrays = stores_for_out(tmp_path / "out")["arrays"]
+    key = str(TableStore(tmp_path / "out" / "smallcrop.duckdb").read("fruitlet_sizes")["capture_key"].iloc[0])
+    assert _rig_of(arrays, key)[0].encoding == "srgb"
+    assert _rig_of(stores_for_out(out)["arrays"], key)[0].encoding == "linear"
