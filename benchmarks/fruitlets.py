@@ -1,10 +1,11 @@
 """Fruitlet benchmark: a simulated season through the fruitlet pipeline, next to thesis Tables 5.1–5.5.
 
 Run ``.venv/bin/python benchmarks/fruitlets.py [--clusters 40] [--days 4] [--seed S] [--out DIR]
-[--write]``. It
+[--encoding E] [--write]``. It
 
 1. simulates a season (:func:`smallcrop_pipelines.sim.season.simulate_fruitlet_season`; 1440×1080,
-   one capture per cluster per day; ``--days 4`` gives the thesis' days 1, 4, 6 and 8) into
+   one capture per cluster per day; ``--days 4`` gives the thesis' days 1, 4, 6 and 8; ``--encoding
+   srgb``: stored as a camera's sRGB images, the same scenes) into
    ``DIR/captures`` with its truth in ``DIR/truth``;
 2. runs the pipeline through Dagster exactly as ``smallcrop run fruitlets`` does
    (:func:`smallcrop_pipelines.runner.run_fruitlets`) into ``DIR/out``, timing it end to end;
@@ -642,6 +643,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--batch-size", type=int, default=None, help="captures per Dagster run (default: the runner's)"
     )
+    parser.add_argument(
+        "--encoding",
+        default="linear",
+        help="how the season's images are stored (simulate fruitlets --encoding: linear, srgb or a gamma)",
+    )
     parser.add_argument("--write", action="store_true", help="update BENCHMARKS.md")
     parser.add_argument(
         "--evaluate-only", action="store_true", help="evaluate DIR as it is (no simulation or run)"
@@ -679,7 +685,9 @@ def run(work: Path, args) -> int:
             )
             return 2
         t0 = time.perf_counter()
-        simulate_fruitlet_season(root, truth_dir, n_clusters=args.clusters, days=days, seed=args.seed)
+        simulate_fruitlet_season(
+            root, truth_dir, n_clusters=args.clusters, days=days, seed=args.seed, encoding=args.encoding
+        )
         timing["simulate_s"] = time.perf_counter() - t0
         print(
             f"simulated {args.clusters} clusters × {len(days)} days in {timing['simulate_s']:.0f} s",
@@ -734,8 +742,10 @@ def run(work: Path, args) -> int:
         "## Fruitlets (`benchmarks/fruitlets.py`)\n\n"
         f"Machine: {machine()}. Date: {dt.date.today().isoformat()}. {versions()}.\n"
         f"Season: {args.clusters} clusters × {len(days)} days ({', '.join(days)}), seed {args.seed}, 1440×1080, "
-        f"{n_captures} captures. Command: `.venv/bin/python benchmarks/fruitlets.py --clusters {args.clusters} "
-        f"--days {args.days} --seed {args.seed}`.\n"
+        f"{n_captures} captures, images stored {args.encoding}. Command: `.venv/bin/python "
+        f"benchmarks/fruitlets.py --clusters {args.clusters} --days {args.days} --seed {args.seed}"
+        + ("" if args.encoding == "linear" else f" --encoding {args.encoding}")
+        + "`.\n"
     )
     print(header)
     print(text)
