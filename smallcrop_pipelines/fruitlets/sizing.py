@@ -277,27 +277,11 @@ def size_detection(
         outcome = NO_DISPARITY
     elif not math.isfinite(width):
         outcome = NO_CIRCLE
-    if outcome is not None:
-        return FruitSize(
-            float(u),
-            float(v),
-            float(major),
-            float(minor),
-            float(angle),
-            d,
-            float("nan"),
-            len(pts),
-            outcome,
-            seen,
-            width,
-        )
-    diameter = width * rig.depth_m(d) / rig.fx * 1000.0
-    if math.isfinite(seen) and seen < min_outline_seen:
-        diameter = float("nan")
+    elif math.isfinite(seen) and seen < min_outline_seen:
         outcome = f"{OCCLUDED_OUTLINE}: {100 * seen:.0f} % seen < {100 * min_outline_seen:.0f} %"
     elif minor < min_axis_ratio * major:
-        diameter = float("nan")
         outcome = f"{FLAT_OUTLINE}: minor/major {minor / major:.2f} < {min_axis_ratio:.2f}"
+    diameter = width * rig.depth_m(d) / rig.fx * 1000.0 if outcome is None else float("nan")
     return FruitSize(
         float(u),
         float(v),
