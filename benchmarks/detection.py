@@ -2,7 +2,7 @@
 
 Run ``.venv/bin/python benchmarks/detection.py [--seeds 101,202] [--clusters 6] [--days 2]
 [--compare] [--limit N] [--explain] [--growth] [--min-outline-seen F] [--diameter-fit FIT]
-[--encoding E]``. Per seed it
+[--encoding E] [--left-only]``. Per seed it
 
 1. simulates a small season (:func:`smallcrop_pipelines.sim.season.simulate_fruitlet_season`,
    1440×1080, one capture per cluster per day; ``--days 2`` gives the thesis' days 1 and 8;
@@ -12,8 +12,11 @@ Run ``.venv/bin/python benchmarks/detection.py [--seeds 101,202] [--clusters 6] 
 2. per capture runs the in-process chain of the fruitlet pipeline: the left image
    (``ReplayStereoCamera.read``), ``SgbmDisparity().compute`` over the pipeline's fruitlet search range,
    ``detect_tags`` + ``cluster_tag``, :func:`~smallcrop_pipelines.fruitlets.classical.segment_fruitlets`
-   and :func:`~smallcrop_pipelines.fruitlets.sizing.size_detection` (``--min-outline-seen``,
-   ``--diameter-fit``: its ``min_outline_seen``, ``diameter_fit``), timing the segmentation;
+   and, as the segmentation resource does by default, the same on the part of the right image
+   around the cluster (:func:`~smallcrop_pipelines.fruitlets.views.segment_right`; ``--left-only``:
+   not), then :func:`~smallcrop_pipelines.fruitlets.views.size_views` (``--min-outline-seen``,
+   ``--diameter-fit``: ``size_detection``'s ``min_outline_seen``, ``diameter_fit``), timing the
+   segmentation of both images;
 3. builds a ``fruitlet_sizes``-like frame and scores it with
    :mod:`smallcrop_pipelines.evaluation.fruitlets` (the matching the real benchmark uses).
 
@@ -71,10 +74,10 @@ from smallcrop_pipelines.fruitlets.sizing import (  # noqa: E402
     DIAMETER_FIT,
     DIAMETER_FITS,
     MIN_OUTLINE_SEEN,
-    size_detection,
     size_record,
 )
 from smallcrop_pipelines.fruitlets.tags import TagDetection  # noqa: E402
+from smallcrop_pipelines.fruitlets.views import segment_right, size_views  # noqa: E402
 
 CACHE = Path("/tmp/det_cache")
 DAYS = ("2021-05-18", "2021-05-21", "2021-05-23", "2021-05-25")  # thesis days 1, 4, 6, 8
@@ -152,6 +155,7 @@ def prepare(
                 "day": parts[-2],
                 "capture": parts[-1],
                 "left": frame.left,
+                "right": frame.right,
                 "rig": frame.rig,
                 "disparity": z["disparity"],
                 "tag": TagDetection(int(tid), c, c.mean(axis=0), int(ham), float(margin)),
@@ -178,17 +182,33 @@ def head_module():
     return mod
 
 
-def run(segment, records: list[dict], **sizing) -> tuple[pd.DataFrame, list[float]]:
-    """Segment and size every record (``sizing``: keywords of ``size_detection``)."""
+def run(segment, records: list[dict], right_view: bool = True, **sizing) -> tuple[pd.DataFrame, list[float]]:
+    """Segment and size every record, as the ``fruitlet_masks`` and ``fruitlet_sizes`` assets do
+    (``right_view``: also segment the right image around the cluster, the segmenter resource's
+    default; ``sizing``: keywords of ``size_detection``). The times are the segmentation's, both
+    images."""
     rows, times = [], []
     for rec in records:
         t0 = time.perf_counter()
-        light = linear_rgb(rec["left"], rec["rig"].encoding)  # as ClassicalSegmenter.segment does
-        fruits = segment(light, rec["disparity"], rec["rig"], rec["tag"])
+        enc = rec["rig"].encoding
+        fruits = segment(
+            linear_rgb(rec["left"], enc), rec["disparity"], rec["rig"], rec["tag"]
+        )  # as the resource
+        dets = [f.detection for f in fruits]
+        right, right_disp = [], None
+        if right_view and dets:
+            right, right_disp, _ = segment_right(
+                lambda *a: [f.detection for f in segment(*a)],
+                linear_rgb(rec["right"], enc),
+                rec["disparity"],
+                rec["rig"],
+                rec["tag"],
+                dets,
+            )
         times.append(time.perf_counter() - t0)
-        for i, f in enumerate(fruits):
+        sizes = size_views(dets, right, rec["disparity"], right_disp, rec["rig"], **sizing)
+        for i, (f, s) in enumerate(zip(fruits, sizes, strict=True)):
             det = f.detection
-            s = size_detection(det, rec["disparity"], rec["rig"], **sizing)
             rows.append(
                 {
                     "day": rec["day"],
@@ -201,7 +221,7 @@ def run(segment, records: list[dict], **sizing) -> tuple[pd.DataFrame, list[floa
                 }
             )
     cols = ["day", "capture", "detection_id", "tag_id", "in_cluster", "score", "u_px", "v_px", "major_px"]
-    cols += ["minor_px", "disparity_px", "diameter_mm", "bump_px", "bump_expected_px"]
+    cols += ["minor_px", "disparity_px", "diameter_mm", "bump_px", "bump_expected_px", "sized_from"]
     return pd.DataFrame(rows, columns=cols), times
 
 
@@ -433,6 +453,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--growth", action="store_true", help="the abscise percent with perfect association and class"
     )
+    ap.add_argument(
+        "--left-only",
+        action="store_true",
+        help="size from the left image only (the segmenter resource's right_view=False, as the thesis)",
+    )
     args = ap.parse_args(argv)
     seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
     try:
@@ -467,7 +492,11 @@ def main(argv: list[str] | None = None) -> int:
         baseline = records[0]["rig"].baseline_m
         for name, fn in versions.items():
             sizes, times = run(
-                fn, records, min_outline_seen=args.min_outline_seen, diameter_fit=args.diameter_fit
+                fn,
+                records,
+                right_view=not args.left_only,
+                min_outline_seen=args.min_outline_seen,
+                diameter_fit=args.diameter_fit,
             )
             sizes = sizes.assign(capture=sizes["capture"].map(lambda c, s=seed: f"{s}_{c}"))
             m, joined = score(sizes, truth, baseline)

@@ -34,8 +34,9 @@ from smallcrop_pipelines.errors import InputError
 from smallcrop_pipelines.fruitlets.association import CaptureObservation, build_tracks
 from smallcrop_pipelines.fruitlets.centres import depth_supports, fruit_centres_tag, half_window_of
 from smallcrop_pipelines.fruitlets.detections import FruitletDetection, pack, unpack
-from smallcrop_pipelines.fruitlets.sizing import size_detection, size_record
+from smallcrop_pipelines.fruitlets.sizing import size_record
 from smallcrop_pipelines.fruitlets.tags import TagDetection, cluster_tag, detect_tags, tag_pose_from_stereo
+from smallcrop_pipelines.fruitlets.views import RIGHT, right_view_disparity, segment_right, size_views
 from smallcrop_pipelines.resources.association import FruitletAssociator
 from smallcrop_pipelines.resources.segmentation import FruitletSegmenter
 from smallcrop_pipelines.resources.stores import ArrayStoreResource, TableStoreResource
@@ -120,7 +121,7 @@ def _overlay(image: np.ndarray, detections: list[FruitletDetection], tag: TagDet
 
 @capture_asset(
     group_name=GROUP,
-    code_version="2",
+    code_version="3",
     deps=[cluster_tags, disparities],
     kinds={"zarr"},
 )
@@ -145,6 +146,8 @@ def _masks(
     tag_attrs = arrays.attrs("cluster_tags", key)
     status, error, tag_id = tag_attrs["status"], tag_attrs["error"], tag_attrs["tag_id"]
     detections: list[FruitletDetection] = []
+    right_detections: list[FruitletDetection] = []
+    right_region = None
     T_camera_tag = np.full((4, 4), np.nan)
     timings: dict[str, float] = {}
     tag = None
@@ -155,6 +158,12 @@ def _masks(
         disp = arrays.read_array("disparities", key, "disparity_px")
         with timed(timings, "segment_s"):
             detections = segmentation.segment(left, disp, rig, tag)
+        if segmentation.right_view and detections:
+            right = arrays.read_array("rectified_frames", key, "right")
+            with timed(timings, "segment_right_s"):
+                right_detections, _, right_region = segment_right(
+                    segmentation.segment, right, disp, rig, tag, detections
+                )
         pose = tag_pose_from_stereo(tag, disp, rig)
         if pose is not None:
             T_camera_tag = pose
@@ -165,8 +174,15 @@ def _masks(
     arrays.write(
         "fruitlet_masks",
         key,
-        {**pack(detections), "T_camera_tag": T_camera_tag},
-        attrs={"tag_id": tag_id, "status": status, "error": error, "backend": backend, **timings},
+        {**pack(detections), **pack(right_detections, prefix=RIGHT), "T_camera_tag": T_camera_tag},
+        attrs={
+            "tag_id": tag_id,
+            "status": status,
+            "error": error,
+            "backend": backend,
+            "right_region": None if right_region is None else list(right_region),
+            **timings,
+        },
     )
     n_in = sum(d.in_cluster for d in detections)
     return CaptureOutput(
@@ -175,6 +191,7 @@ def _masks(
             "status": status,
             "detections": len(detections),
             "in_cluster": n_in,
+            "right_view_detections": len(right_detections),
             "backend": dg.MetadataValue.json(backend),
             **timings,
             "masks": preview(_overlay(left, detections, tag), title="masks"),
@@ -189,7 +206,7 @@ def _day_and_name(frame_attrs: dict) -> tuple[dt.date | None, str]:
 
 @capture_asset(
     group_name=GROUP,
-    code_version="4",
+    code_version="5",
     deps=[fruitlet_masks],
     pool="duckdb_writer",
     kinds={"duckdb"},
@@ -220,6 +237,9 @@ def _sizes(context: dg.AssetExecutionContext, arrays: ArrayStoreResource, key: s
     packed = arrays.read("fruitlet_masks", key)
     detections = unpack(packed)
     disp = arrays.read_array("disparities", key, "disparity_px")
+    region = mask_attrs.get("right_region")  # (stores written before the right view have none)
+    right_disp = None if region is None else right_view_disparity(disp, tuple(int(v) for v in region))
+    sizes_of = size_views(detections, unpack(packed, prefix=RIGHT), disp, right_disp, rig)
     day, name = _day_and_name(frame_attrs)
     T = packed["T_camera_tag"]
     centres = fruit_centres_tag(detections, disp, rig, T if np.all(np.isfinite(T)) else None)
@@ -227,14 +247,14 @@ def _sizes(context: dg.AssetExecutionContext, arrays: ArrayStoreResource, key: s
     backend = arrays.attrs("disparities", key).get("backend")
     support = depth_supports(detections, disp, rig, half_window_px=half_window_of(backend))
     rows = []
-    for i, (det, tag_xyz) in enumerate(zip(detections, centres, strict=True)):
+    for i, (det, size, tag_xyz) in enumerate(zip(detections, sizes_of, centres, strict=True)):
         rows.append(
             {
                 "day": day,
                 "capture": name,
                 "tag_id": mask_attrs["tag_id"],
                 "detection_id": i,
-                **size_record(det, size_detection(det, disp, rig)),
+                **size_record(det, size),
                 "capture_key": key,
                 "x_tag_m": float(tag_xyz[0]),
                 "y_tag_m": float(tag_xyz[1]),
@@ -243,6 +263,8 @@ def _sizes(context: dg.AssetExecutionContext, arrays: ArrayStoreResource, key: s
             }
         )
     sizes = pd.DataFrame(rows, columns=list(_SIZE_COLUMNS))
+    for column in _NULLABLE_FLOAT_COLUMNS:  # typed even when a capture has no value in them
+        sizes[column] = pd.array(sizes[column].tolist(), dtype="Float64")
     sized = int(sizes["diameter_mm"].notna().sum()) if len(sizes) else 0
     capture_row = pd.DataFrame(
         [
@@ -286,6 +308,13 @@ def _sizes(context: dg.AssetExecutionContext, arrays: ArrayStoreResource, key: s
     )
 
 
+_NULLABLE_FLOAT_COLUMNS = (
+    "diameter_mm",
+    "outline_seen",
+    "diameter_px",
+    "diameter_left_mm",
+    "diameter_right_mm",
+)
 _SIZE_COLUMNS = (
     "day",
     "capture",
@@ -304,6 +333,9 @@ _SIZE_COLUMNS = (
     "n_fit_points",
     "outline_seen",
     "diameter_px",
+    "sized_from",
+    "diameter_left_mm",
+    "diameter_right_mm",
     "x_tag_m",
     "y_tag_m",
     "z_tag_m",

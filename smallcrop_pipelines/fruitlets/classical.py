@@ -80,7 +80,7 @@ from scipy.cluster.hierarchy import fcluster, linkage
 
 from smallcrop_pipelines.capture.rig import StereoRig
 from smallcrop_pipelines.fruitlets.detections import FruitletDetection
-from smallcrop_pipelines.fruitlets.tags import TagDetection, tag_mask
+from smallcrop_pipelines.fruitlets.tags import TagDetection, tag_disparity, tag_mask
 
 
 @dataclass(frozen=True)
@@ -815,9 +815,9 @@ def segment_fruitlets(
     grey = _luminance(image)
     features = _shading_invariant(image, disparity)
     tmask = tag_mask(tag, (h, w), margin=0.3)
-    tag_disp = disparity[tag_mask(tag, (h, w), margin=-0.05) & np.isfinite(disparity)]
-    if tag_disp.size:
-        z_tag = rig.depth_m(float(np.median(tag_disp)))
+    d_tag = tag_disparity(tag, disparity)
+    if math.isfinite(d_tag):
+        z_tag = rig.depth_m(d_tag)
     else:
         z_tag = rig.fx * 0.03 / max(tag.side_px, 1.0)  # a ~3 cm tag, as a last resort
     z_near, z_far = max(0.05, z_tag - p.depth_band_m), z_tag + p.depth_band_m
@@ -1092,10 +1092,9 @@ def _classify_clusters(
 ) -> list[ClassicalFruit]:
     if not fruits:
         return fruits
-    tag_disp = disparity[tag_mask(tag, disparity.shape, margin=-0.05) & np.isfinite(disparity)]
-    d_tag = (
-        float(np.median(tag_disp)) if tag_disp.size else float(np.nanmedian([f.disparity_px for f in fruits]))
-    )
+    d_tag = tag_disparity(tag, disparity)
+    if not math.isfinite(d_tag):
+        d_tag = float(np.nanmedian([f.disparity_px for f in fruits]))
 
     def point(u: float, v: float, d: float) -> np.ndarray:
         z = rig.depth_m(d)

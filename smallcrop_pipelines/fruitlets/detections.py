@@ -127,8 +127,9 @@ class FruitletDetection:
         )
 
 
-def pack(detections: Sequence[FruitletDetection]) -> dict[str, np.ndarray]:
-    """Flat arrays of a list of detections (order kept: index = detection id).
+def pack(detections: Sequence[FruitletDetection], prefix: str = "") -> dict[str, np.ndarray]:
+    """Flat arrays of a list of detections (order kept: index = detection id), each name after
+    ``prefix`` (two lists in one group: e.g. ``"right_"`` for the right image's).
 
     Returns:
         ``origin`` (N, 2) int32 (x0, y0); ``shape`` (N, 2) int32 (h, w); ``score`` (N,) float64;
@@ -138,7 +139,7 @@ def pack(detections: Sequence[FruitletDetection]) -> dict[str, np.ndarray]:
     """
     n = len(detections)
     fits = [d.fit_points for d in detections]
-    return {
+    arrays = {
         "fit_count": np.array([-1 if f is None else len(f) for f in fits], dtype=np.int32),
         "fit_points": (
             np.concatenate([f for f in fits if f is not None]).astype(np.float64)
@@ -154,14 +155,19 @@ def pack(detections: Sequence[FruitletDetection]) -> dict[str, np.ndarray]:
             [np.nan if d.outline_seen is None else d.outline_seen for d in detections], dtype=np.float64
         ),
     }
+    return {prefix + name: values for name, values in arrays.items()}
 
 
-def unpack(arrays: dict[str, np.ndarray]) -> list[FruitletDetection]:
-    """The detections :func:`pack` packed.
+def unpack(arrays: dict[str, np.ndarray], prefix: str = "") -> list[FruitletDetection]:
+    """The detections :func:`pack` packed (with ``prefix``; none packed with it: an empty list).
 
     Raises:
         ValueError: arrays of inconsistent lengths.
     """
+    if prefix:
+        if prefix + "origin" not in arrays:
+            return []
+        arrays = {k[len(prefix) :]: v for k, v in arrays.items() if k.startswith(prefix)}
     origin, shape = np.asarray(arrays["origin"]), np.asarray(arrays["shape"])
     score, in_cluster = np.asarray(arrays["score"]), np.asarray(arrays["in_cluster"])
     bits = np.asarray(arrays["mask_bits"], dtype=bool)

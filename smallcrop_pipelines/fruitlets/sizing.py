@@ -33,6 +33,9 @@ no fit removes). Greene's abscise percent with perfect association, mean absolut
 the difference of its axes, an error nearly the same on every day that cancels in growth (and in
 the abscise rule, which is relative to the MFG).
 
+A fruit the right image shows too (:mod:`~smallcrop_pipelines.fruitlets.views`) is sized there by
+the same rules, and :func:`combine_views` takes the mean of the views that gave a size.
+
 An outline whose ellipse is much flatter than a fruitlet can look is not sized: a fruitlet's
 length is at most about 1.25× its diameter, so from any view its silhouette's minor/major axis
 ratio is at least :data:`MIN_AXIS_RATIO` (0.8). A flatter ellipse means the visible outline was
@@ -81,7 +84,7 @@ both days per pair); 75 % and 80 % do not differ (paired −0.06), so 80 % stays
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -113,6 +116,8 @@ NO_CIRCLE = "outline points fit no circle"
 #: axis (thesis §5.2.3).
 DIAMETER_FITS = ("circle", "minor_axis")
 DIAMETER_FIT = "circle"
+#: ``FruitSize.sized_from``: the left image's outline, the right image's, or both (their mean).
+SIZED_FROM = ("left", "right", "both")
 #: Residual scale (px) of the circle fit's soft-L1 weights: points further off the circle than
 #: this (a bump of a stalk, a neighbour's edge) count less and less.
 CIRCLE_SCALE_PX = 1.0
@@ -136,6 +141,12 @@ class FruitSize:
     #: The width in px that ``diameter_mm`` is computed from (the fitted circle's diameter or the
     #: minor axis, :data:`DIAMETER_FIT`; NaN: not fitted).
     diameter_px: float = float("nan")
+    #: Which views gave ``diameter_mm`` (:data:`SIZED_FROM`; None: not sized, or one view's size
+    #: not yet combined) and each view's own diameter (NaN: that view gave none), set by
+    #: :func:`combine_views`.
+    sized_from: str | None = None
+    diameter_left_mm: float = float("nan")
+    diameter_right_mm: float = float("nan")
 
 
 def outline_points(det: FruitletDetection) -> tuple[np.ndarray, float]:
@@ -297,6 +308,34 @@ def size_detection(
     )
 
 
+def combine_views(left: FruitSize, right: FruitSize | None) -> FruitSize:
+    """One fruit's size from its left-image size and, when the right image showed it too, its
+    right-image size (:mod:`~smallcrop_pipelines.fruitlets.views`).
+
+    ``diameter_mm`` and ``diameter_px`` are the mean of the views that gave a size (one view:
+    its own); the ellipse, centre and disparity stay the left image's (the fruit's table row is
+    its left detection), except that a fruit sized only from the right takes the right view's
+    disparity when the left has none. ``outcome`` is None when either view gave a size, else the
+    left view's reason."""
+    sized = [s for s in (left, right) if s is not None and math.isfinite(s.diameter_mm)]
+    right_mm = float("nan") if right is None else right.diameter_mm
+    if not sized:
+        return replace(left, sized_from=None, diameter_left_mm=left.diameter_mm, diameter_right_mm=right_mm)
+    from_left = math.isfinite(left.diameter_mm)
+    which = "both" if len(sized) == 2 else ("left" if from_left else "right")
+    d = left.disparity_px if math.isfinite(left.disparity_px) else sized[0].disparity_px
+    return replace(
+        left,
+        disparity_px=d,
+        diameter_mm=float(np.mean([s.diameter_mm for s in sized])),
+        diameter_px=float(np.mean([s.diameter_px for s in sized])),
+        outcome=None,
+        sized_from=which,
+        diameter_left_mm=left.diameter_mm,
+        diameter_right_mm=right_mm,
+    )
+
+
 def size_record(det: FruitletDetection, size: FruitSize) -> dict[str, object]:
     """The ``fruitlet_sizes`` columns of one sized detection (class, score, ellipse, disparity,
     diameter — NULL when not sized — and why not)."""
@@ -307,10 +346,17 @@ def size_record(det: FruitletDetection, size: FruitSize) -> dict[str, object]:
         "v_px": size.v_px,
         "major_px": size.major_px,
         "minor_px": size.minor_px,
-        "diameter_px": size.diameter_px if math.isfinite(size.diameter_px) else None,
+        "diameter_px": _or_none(size.diameter_px),
         "disparity_px": size.disparity_px,
-        "diameter_mm": size.diameter_mm if math.isfinite(size.diameter_mm) else None,
+        "diameter_mm": _or_none(size.diameter_mm),
         "outcome": size.outcome,
         "n_fit_points": size.n_fit_points,
         "outline_seen": size.outline_seen if math.isfinite(size.outline_seen) else None,
+        "sized_from": size.sized_from,
+        "diameter_left_mm": _or_none(size.diameter_left_mm),
+        "diameter_right_mm": _or_none(size.diameter_right_mm),
     }
+
+
+def _or_none(value: float) -> float | None:
+    return float(value) if math.isfinite(value) else None

@@ -162,6 +162,13 @@ def tag_mask(tag: TagDetection, shape: tuple[int, int], *, margin: float = 0.25)
     return mask.astype(bool)
 
 
+def tag_disparity(tag: TagDetection, disparity: np.ndarray) -> float:
+    """Median finite disparity (px) over the tag's printed square shrunk by 5 % of a side (so no
+    pixel of its surround counts); NaN when none."""
+    values = disparity[tag_mask(tag, disparity.shape, margin=-0.05) & np.isfinite(disparity)]
+    return float(np.median(values)) if values.size else float("nan")
+
+
 #: Least-median-of-squares first fit of the tag plane: hypotheses tried (planes through three
 #: sampled points) and at most this many points scored for each (a fixed-seed sample: the pose
 #: is deterministic).

@@ -25,7 +25,18 @@ from smallcrop_pipelines.fruitlets.tags import TagDetection
 
 
 class FruitletSegmenter(dg.ConfigurableResource, ABC):
-    """Detector + instance segmenter of fruitlets."""
+    """Detector + instance segmenter of fruitlets.
+
+    With ``right_view`` (the default) the ``fruitlet_masks`` asset also segments the right image
+    around the tagged cluster, for a second outline of each fruit to size
+    (:mod:`~smallcrop_pipelines.fruitlets.views`); ``right_view=False`` sizes from the left image
+    only, as the thesis does."""
+
+    right_view: bool = Field(
+        default=True,
+        description="Also segment the right image around the tagged cluster: a fruit hidden in the "
+        "left image is sized from the right one, a fruit seen in both from the mean.",
+    )
 
     @abstractmethod
     def segment(
@@ -95,7 +106,7 @@ class ClassicalSegmenter(FruitletSegmenter):
     def describe(self) -> dict[str, Any]:
         import dataclasses
 
-        return {"name": "classical", **dataclasses.asdict(self.params())}
+        return {"name": "classical", "right_view": self.right_view, **dataclasses.asdict(self.params())}
 
 
 class MaskRCNNSegmenter(FruitletSegmenter):
@@ -158,6 +169,7 @@ class MaskRCNNSegmenter(FruitletSegmenter):
             "content_sha256": loaded.content_sha256,
             "device": str(next(loaded.model.parameters()).device),
             "score_threshold": self.score_threshold,
+            "right_view": self.right_view,
             "arch": loaded.arch.to_dict(),
             "torch": torch.__version__,
             "torchvision": torchvision.__version__,

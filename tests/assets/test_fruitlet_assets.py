@@ -102,6 +102,35 @@ def test_sizes_are_close_to_the_truth(season):
     assert has_centre[support >= MIN_DEPTH_SUPPORT].all()
 
 
+def test_sizes_say_which_views_gave_them_and_the_right_detections_are_stored(season):
+    from smallcrop_pipelines.fruitlets.detections import unpack
+    from smallcrop_pipelines.fruitlets.views import RIGHT
+    from smallcrop_pipelines.resources.stores import stores_for_out
+
+    _, out, _, _, _ = season
+    sizes = TableStore(out / "smallcrop.duckdb").read("fruitlet_sizes")
+    sized = sizes[sizes["diameter_mm"].notna()]
+    assert (
+        set(sized["sized_from"]) <= {"left", "right", "both"}
+        and sizes["sized_from"][sizes["diameter_mm"].isna()].isna().all()
+    )
+    both = sized[sized["sized_from"] == "both"]
+    assert len(both) >= 1
+    np.testing.assert_allclose(
+        both["diameter_mm"], 0.5 * (both["diameter_left_mm"] + both["diameter_right_mm"])
+    )
+    left = sized[sized["sized_from"] == "left"]
+    np.testing.assert_allclose(left["diameter_mm"], left["diameter_left_mm"])
+    assert left["diameter_right_mm"].isna().all()
+    # only the tagged cluster's fruit are looked for in the right image
+    assert (sizes["sized_from"].isin(["right", "both"]) <= sizes["in_cluster"]).all()
+    arrays = stores_for_out(out)["arrays"]
+    key = str(both["capture_key"].iloc[0])
+    x0, y0, x1, y1 = arrays.attrs("fruitlet_masks", key)["right_region"]
+    right = unpack(arrays.read("fruitlet_masks", key), prefix=RIGHT)
+    assert right and all(x0 <= d.box_xyxy[0] and d.box_xyxy[2] <= x1 and y0 <= d.box_xyxy[1] for d in right)
+
+
 def test_tracks_link_days_and_a_rerun_changes_nothing(season):
     root, out, _, _, _ = season
     store = TableStore(out / "smallcrop.duckdb")
