@@ -159,6 +159,9 @@ class RunSummary:
     unchanged: list[str] = field(default_factory=list)
     problems: list[str] = field(default_factory=list)
     run_ids: list[str] = field(default_factory=list)
+    #: Why each batch of captures that failed as a whole failed (its captures were then run one
+    #: by one, each failure its own; one capture's bad input is the usual reason).
+    batch_failures: list[str] = field(default_factory=list)
 
 
 def failure_reason(result: dg.ExecuteInProcessResult) -> str:
@@ -313,6 +316,7 @@ def run_captures(
         # the captures that did not fail are stored and materialised up to the failed step: plan
         # again what each still needs and run them one by one, so each failure is its own
         progress(f"    a capture of this batch failed ({outcome.reason}); running its captures one by one")
+        summary.batch_failures.append(outcome.reason)
         keys = set(batch.keys)
         again = {
             r.ref.key: r

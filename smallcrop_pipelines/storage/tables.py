@@ -694,12 +694,13 @@ def _groups(parts: list[tuple[str, pd.DataFrame, dict[str, object]]]) -> list[tu
 
 def _stage_class(values: pd.Series) -> str:
     """What a column of one part is, for :func:`_groups`: ``"missing"`` (every value), ``"text"``
-    (object or string dtype), else its dtype."""
+    (object or string dtype), else its dtype (a numpy dtype's code, a pandas extension dtype's
+    name, e.g. ``Float64``: nullable columns)."""
     if values.isna().all():
         return "missing"
     if values.dtype == object or pd.api.types.is_string_dtype(values.dtype):
         return "text"
-    return values.dtype.str
+    return getattr(values.dtype, "str", None) or str(values.dtype)
 
 
 def _check_part(table: str, rows: pd.DataFrame, key: Mapping[str, object]) -> dict[str, object]:

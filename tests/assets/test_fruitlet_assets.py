@@ -47,6 +47,10 @@ def test_every_capture_has_an_outcome_and_bad_ones_fail_alone(season):
     root, out, summary, season_result, _ = season
     assert season_result.success
     assert [relpath for relpath, _ in summary.failed] == [f"fruitlets/{DAYS[1]}/broken"]
+    # only the broken capture's batch fell back to one run per capture (a batch that fails for
+    # another reason, e.g. its table rows cannot be written together, would run every capture
+    # alone: right, but several times slower)
+    assert summary.batch_failures and all("broken/left.png" in r for r in summary.batch_failures)
     assert "left.png" in summary.failed[0][1]
     store = TableStore(out / "smallcrop.duckdb")
     caps = store.read("fruitlet_captures").set_index("capture")

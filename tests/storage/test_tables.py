@@ -158,6 +158,25 @@ def test_a_batch_of_partitions_gives_what_one_replacement_after_the_other_gives(
     assert len(at_once.read("fruitlet_sizes", {"capture": "c3"})) == 0
 
 
+def test_parts_with_nullable_extension_columns_are_staged_together(store):
+    """Pandas' nullable dtypes (``Float64``, ``Int64``, ``boolean``: what a writer uses for a
+    column that may be NULL in every row of a part) group like numpy ones, and read back as one
+    replacement after the other would give them."""
+
+    def part(capture: str, values: list) -> tuple:
+        rows = sizes(capture, len(values))
+        rows["right_mm"] = pd.array(values, dtype="Float64")
+        rows["n_views"] = pd.array([None if v is None else 2 for v in values], dtype="Int64")
+        return ("fruitlet_sizes", rows, {"capture": capture})
+
+    batch = [part("c1", [None, 6.5]), part("c2", [7.0]), part("c3", [None])]
+    assert [len(i) for _, i in tables_module._groups(batch[:2])] == [2]
+    assert store.replace_partitions(batch) == [2, 1, 1]
+    got = store.read("fruitlet_sizes").sort_values(["capture", "detection_id"])
+    assert got["right_mm"].isna().tolist() == [True, False, False, True]
+    assert got["right_mm"].dropna().tolist() == [6.5, 7.0] and got["n_views"].dropna().tolist() == [2, 2]
+
+
 def test_a_batched_part_whose_rows_lack_its_key_names_it_and_writes_nothing(duck):
     duck.replace_partition("fruitlet_sizes", sizes("c1", 3), {"capture": "c1"})
     with pytest.raises(ValueError, match=r"1 of 2 rows do not match key column 'capture' = 'c3'"):
