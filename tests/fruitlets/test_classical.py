@@ -7,6 +7,7 @@ from smallcrop_pipelines.capture.rig import StereoRig
 from smallcrop_pipelines.fruitlets.classical import segment_fruitlets
 from smallcrop_pipelines.fruitlets.sizing import OCCLUDED_OUTLINE, size_detection
 from smallcrop_pipelines.fruitlets.tags import TagDetection
+from tests.fruitlets.scenes import draw_sphere
 
 RIG = StereoRig(
     width=480, height=360, fx=600.0, fy=600.0, cx=240.0, cy=180.0, cx_right=240.0, baseline_m=0.06
@@ -23,12 +24,7 @@ def _scene(spheres, occluder=None, seed=0):
     image = np.full((h, w, 3), 35.0) + rng.normal(0, 2.0, (h, w, 3))
     depth = np.full((h, w), Z_M + 0.05)
     for (u, v), radius_m in spheres:
-        r_px = radius_m * RIG.fx / Z_M
-        rho2 = ((xs - u) ** 2 + (ys - v) ** 2) / r_px**2
-        inside = rho2 < 1
-        shade = np.sqrt(np.clip(1 - rho2, 0, 1))
-        image[inside] = (np.array([120.0, 190.0, 80.0]) * shade[inside, None]) + 15
-        depth[inside] = Z_M - radius_m * shade[inside]
+        draw_sphere(image, depth, u, v, radius_m, Z_M, RIG.fx)
     if occluder is not None:
         x0, x1 = occluder
         band = (xs >= x0) & (xs < x1)

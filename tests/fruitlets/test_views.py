@@ -18,6 +18,7 @@ from smallcrop_pipelines.fruitlets.views import (
     segment_right,
     size_views,
 )
+from tests.fruitlets.scenes import draw_sphere
 
 RIG = StereoRig(
     width=480, height=360, fx=600.0, fy=600.0, cx=240.0, cy=180.0, cx_right=240.0, baseline_m=0.06
@@ -49,12 +50,7 @@ def _view(eye: str, sphere_uv, radius_m: float, band, seed: int = 0):
     corners = np.array([[tx, ty + side], [tx + side, ty + side], [tx + side, ty], [tx, ty]], dtype=float)
     tag = TagDetection(7, corners, corners.mean(axis=0), 0, 90.0)
     u, v = sphere_uv[0] - shift(Z_M - radius_m), sphere_uv[1]
-    r_px = radius_m * RIG.fx / Z_M
-    rho2 = ((xs - u) ** 2 + (ys - v) ** 2) / r_px**2
-    inside = rho2 < 1
-    shade = np.sqrt(np.clip(1 - rho2, 0, 1))
-    image[inside] = (np.array([120.0, 190.0, 80.0]) * shade[inside, None]) + 15
-    depth[inside] = Z_M - radius_m * shade[inside]
+    draw_sphere(image, depth, u, v, radius_m, Z_M, RIG.fx)
     z_band = Z_M - 0.03
     x0, x1 = band[0] - shift(z_band), band[1] - shift(z_band)
     leaf = (xs >= x0) & (xs < x1) & (ys >= v - 40) & (ys < v + 40)
