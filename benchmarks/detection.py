@@ -49,6 +49,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -77,7 +78,7 @@ from smallcrop_pipelines.fruitlets.sizing import (  # noqa: E402
     size_record,
 )
 from smallcrop_pipelines.fruitlets.tags import TagDetection  # noqa: E402
-from smallcrop_pipelines.fruitlets.views import segment_right, size_views  # noqa: E402
+from smallcrop_pipelines.fruitlets.views import segment_crop, segment_right, size_views  # noqa: E402
 
 CACHE = Path("/tmp/det_cache")
 DAYS = ("2021-05-18", "2021-05-21", "2021-05-23", "2021-05-25")  # thesis days 1, 4, 6, 8
@@ -198,7 +199,7 @@ def run(segment, records: list[dict], right_view: bool = True, **sizing) -> tupl
         right, right_disp = [], None
         if right_view and dets:
             right, right_disp, _ = segment_right(
-                lambda *a: [f.detection for f in segment(*a)],
+                partial(segment_crop, lambda *a: [f.detection for f in segment(*a)]),
                 linear_rgb(rec["right"], enc),
                 rec["disparity"],
                 rec["rig"],

@@ -162,7 +162,7 @@ def _masks(
             right = arrays.read_array("rectified_frames", key, "right")
             with timed(timings, "segment_right_s"):
                 right_detections, _, right_region = segment_right(
-                    segmentation.segment, right, disp, rig, tag, detections
+                    segmentation.segment_region, right, disp, rig, tag, detections
                 )
         pose = tag_pose_from_stereo(tag, disp, rig)
         if pose is not None:

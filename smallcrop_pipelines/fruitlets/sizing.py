@@ -351,7 +351,7 @@ def size_record(det: FruitletDetection, size: FruitSize) -> dict[str, object]:
         "diameter_mm": _or_none(size.diameter_mm),
         "outcome": size.outcome,
         "n_fit_points": size.n_fit_points,
-        "outline_seen": size.outline_seen if math.isfinite(size.outline_seen) else None,
+        "outline_seen": _or_none(size.outline_seen),
         "sized_from": size.sized_from,
         "diameter_left_mm": _or_none(size.diameter_left_mm),
         "diameter_right_mm": _or_none(size.diameter_right_mm),

@@ -17,9 +17,11 @@ Steps (all geometry from the left disparity; nothing is matched twice):
    region (a left pixel ``(x, y)`` of disparity ``d`` is the right pixel ``(x − d, y)``; where two
    land on one pixel the nearer wins; what the left camera did not see stays NaN). No second
    stereo match is run.
-3. :func:`segment_right`: the capture's own segmenter on that crop of the right image, with the
-   warped disparity, the crop's rig (:func:`crop_rig`) and the tag moved into the right image
-   (:func:`right_view_tag`); the detections come back in whole-right-image pixels.
+3. :func:`segment_right`: the capture's own segmenter on that region of the right image, with
+   the warped disparity and the tag moved into the right image (:func:`right_view_tag`): the
+   classical one on the crop (:func:`segment_crop`, with the crop's rig), Mask R-CNN on the
+   whole image, keeping what lies in the region (it resizes its input to a fixed size, so a crop
+   would show it the fruit larger than it learned them); detections in whole-image pixels.
 4. :func:`match_views`: an in-cluster left detection's right twin is the right detection
    nearest to where its centre lands (``u − d``), within :data:`MATCH_RADIUS_FRACTION` of its
    radius, one to one (Hungarian).
@@ -34,8 +36,9 @@ days 1, 4, 6, 8; perfect association): target fruit sized 2586 → 3054 (+18 %),
 either way. The two views' size errors of one fruit correlate 0.93 (silhouettes 13° apart), so
 the mean of two is only a little steadier (growth error std of fruit sized from the left on both
 days 0.152 → 0.148 mm); the fruit sized from the right image alone are harder ones (size error
-std 0.34 mm against 0.31; growth error std 0.19–0.20 mm; most are fully visible but their left
-outline had too few edges of their own). Greene's abscise percent against the truth's, mean
+std 0.34 mm against 0.31; growth error std 0.19–0.20 mm; most are fully visible, but
+less than 80 % of their left outline counted as seen: rays without an edge of their own, or
+something nearer just outside). Greene's abscise percent against the truth's, mean
 absolute error in points (paired difference, s.e. over the nine seasons): Day 4–8 5.40 → 3.77
 (−1.63, 0.83), Day 1–6 3.81 → 3.21, Day 1–8 2.32 → 2.19; Day 1–4 3.00 → 4.80 (+1.80, 0.69),
 Day 4–6 8.97 → 8.84, Day 6–8 7.28 → 7.91; all 54 pairs 5.13 → 5.12 (−0.01, 0.38). More fruit
@@ -71,6 +74,11 @@ MATCH_RADIUS_FRACTION = 0.35
 REGION_MARGIN_RADII = 1.5
 
 Segment = Callable[[np.ndarray, np.ndarray, StereoRig, TagDetection], list[FruitletDetection]]
+#: ``FruitletSegmenter.segment_region``'s signature: detections inside a region (``x0, y0, x1,
+#: y1``) of an image, in whole-image pixels.
+SegmentRegion = Callable[
+    [np.ndarray, np.ndarray, StereoRig, TagDetection, tuple[int, int, int, int]], list[FruitletDetection]
+]
 
 
 def detection_disparity(det: FruitletDetection, disparity: np.ndarray) -> float:
@@ -159,8 +167,29 @@ def crop_rig(rig: StereoRig, region: tuple[int, int, int, int]) -> StereoRig:
     )
 
 
-def segment_right(
+def segment_crop(
     segment: Segment,
+    image: np.ndarray,
+    disparity: np.ndarray,
+    rig: StereoRig,
+    tag: TagDetection,
+    region: tuple[int, int, int, int],
+) -> list[FruitletDetection]:
+    """``segment`` run on the ``region`` crop of an image (with the crop of its disparity, the
+    crop's rig and the tag moved into the crop); its detections in whole-image pixels. Right for a
+    segmenter whose scales come from the rig and the disparity, not from the image's size (the
+    classical one)."""
+    x0, y0, x1, y1 = region
+    shift = np.array([x0, y0], dtype=np.float64)
+    tag_crop = replace(tag, corners_px=tag.corners_px - shift, center_px=np.asarray(tag.center_px) - shift)
+    found = segment(
+        np.ascontiguousarray(image[y0:y1, x0:x1]), disparity[y0:y1, x0:x1], crop_rig(rig, region), tag_crop
+    )
+    return [det.shifted(x0, y0) for det in found]
+
+
+def segment_right(
+    segment_region: SegmentRegion,
     right: np.ndarray,
     disparity: np.ndarray,
     rig: StereoRig,
@@ -170,7 +199,8 @@ def segment_right(
     """Detections of the right image near the left ones (steps 1–3 of the module docstring).
 
     Args:
-        segment: the capture's segmenter (``FruitletSegmenter.segment``'s signature).
+        segment_region: the capture's segmenter on a region (``FruitletSegmenter.segment_region``;
+            for a plain ``segment`` function, ``partial(segment_crop, segment)``).
         right: (H, W, 3) uint8 rectified right image.
         disparity: (H, W) float32 left disparity (px, NaN invalid).
         rig, tag: the capture's rectified rig and cluster tag (left image).
@@ -190,13 +220,8 @@ def segment_right(
     if region is None:
         return [], np.full(disparity.shape, np.nan, dtype=np.float32), None
     warped = right_view_disparity(disparity, region)
-    x0, y0, x1, y1 = region
-    tag_r = right_view_tag(tag, d_tag)
-    tag_crop = replace(tag_r, corners_px=tag_r.corners_px - [x0, y0], center_px=tag_r.center_px - [x0, y0])
-    found = segment(
-        np.ascontiguousarray(right[y0:y1, x0:x1]), warped[y0:y1, x0:x1], crop_rig(rig, region), tag_crop
-    )
-    return [det.shifted(x0, y0) for det in found], warped, region
+    found = segment_region(right, warped, rig, right_view_tag(tag, d_tag), region)
+    return found, warped, region
 
 
 def match_views(left_uvd: np.ndarray, left_radius: np.ndarray, right_uv: np.ndarray) -> np.ndarray:

@@ -22,6 +22,7 @@ from pydantic import Field, PrivateAttr
 from smallcrop_pipelines.capture.rig import StereoRig, linear_rgb
 from smallcrop_pipelines.fruitlets.detections import FruitletDetection
 from smallcrop_pipelines.fruitlets.tags import TagDetection
+from smallcrop_pipelines.fruitlets.views import segment_crop
 
 
 class FruitletSegmenter(dg.ConfigurableResource, ABC):
@@ -53,6 +54,20 @@ class FruitletSegmenter(dg.ConfigurableResource, ABC):
         Returns:
             Detections, best score first; masks do not overlap.
         """
+
+    def segment_region(
+        self,
+        image: np.ndarray,
+        disparity: np.ndarray,
+        rig: StereoRig,
+        tag: TagDetection,
+        region: tuple[int, int, int, int],
+    ) -> list[FruitletDetection]:
+        """Fruitlet detections inside ``region`` (``x0, y0, x1, y1``) of an image, in whole-image
+        pixels (the right view's, :mod:`~smallcrop_pipelines.fruitlets.views`). This default
+        segments the crop (:func:`~smallcrop_pipelines.fruitlets.views.segment_crop`): right for a
+        backend whose scales come from the rig and the disparity."""
+        return segment_crop(self.segment, image, disparity, rig, tag, region)
 
     @abstractmethod
     def describe(self) -> dict[str, Any]:
@@ -156,6 +171,25 @@ class MaskRCNNSegmenter(FruitletSegmenter):
             score_threshold=self.score_threshold,
             exclude=tag_mask(tag, image.shape[:2]),
         )
+
+    def segment_region(
+        self,
+        image: np.ndarray,
+        disparity: np.ndarray,
+        rig: StereoRig,
+        tag: TagDetection,
+        region: tuple[int, int, int, int],
+    ) -> list[FruitletDetection]:
+        """The whole image segmented, the detections whose box centre lies in ``region`` kept:
+        the network resizes its input to a fixed size, so a crop would show it the fruit larger
+        than it learned them."""
+        x0, y0, x1, y1 = region
+        kept = []
+        for det in self.segment(image, disparity, rig, tag):
+            bx0, by0, bx1, by1 = det.box_xyxy
+            if x0 <= 0.5 * (bx0 + bx1) < x1 and y0 <= 0.5 * (by0 + by1) < y1:
+                kept.append(det)
+        return kept
 
     def describe(self) -> dict[str, Any]:
         import torch

@@ -1,6 +1,7 @@
 """The right image as a second view for sizing: warping, the crop, matching and combining."""
 
 import math
+from functools import partial
 
 import numpy as np
 import pytest
@@ -15,13 +16,23 @@ from smallcrop_pipelines.fruitlets.views import (
     crop_rig,
     match_views,
     right_view_disparity,
+    segment_crop,
     segment_right,
     size_views,
 )
+from smallcrop_pipelines.resources.segmentation import ClassicalSegmenter
 from tests.fruitlets.scenes import draw_sphere
 
-RIG = StereoRig(
-    width=480, height=360, fx=600.0, fy=600.0, cx=240.0, cy=180.0, cx_right=240.0, baseline_m=0.06
+RIG = StereoRig(  # the scenes' values are proportional to the light
+    width=480,
+    height=360,
+    fx=600.0,
+    fy=600.0,
+    cx=240.0,
+    cy=180.0,
+    cx_right=240.0,
+    baseline_m=0.06,
+    encoding="linear",
 )
 Z_M = 0.25
 
@@ -87,9 +98,12 @@ def test_a_fruit_hidden_by_a_leaf_in_the_left_image_is_sized_from_the_right_one(
     band = (uv[0] - r_px - 6, uv[0] - 0.4 * r_px)  # hides the fruit's left third from the left camera
     left, disparity, tag = _view("left", uv, radius_m, band)
     right, _, _ = _view("right", uv, radius_m, band)
-    found = _segment(left, disparity, RIG, tag)
+    segmenter = ClassicalSegmenter()  # as the fruitlet_masks asset calls it
+    found = segmenter.segment(left, disparity, RIG, tag)
     assert len(found) == 1
-    right_found, right_disp, region = segment_right(_segment, right, disparity, RIG, tag, found)
+    right_found, right_disp, region = segment_right(
+        segmenter.segment_region, right, disparity, RIG, tag, found
+    )
     assert (
         region is not None
         and (region[2] - region[0]) * (region[3] - region[1]) < 0.5 * RIG.width * RIG.height
@@ -115,7 +129,9 @@ def test_a_fruit_seen_whole_in_both_images_is_sized_from_both():
     right, _, _ = _view("right", uv, radius_m, band)
     found = _segment(left, disparity, RIG, tag)
     assert found[0].in_cluster  # (the leaf's end is a weak blob of no cluster: never sized twice)
-    right_found, right_disp, _ = segment_right(_segment, right, disparity, RIG, tag, found)
+    right_found, right_disp, _ = segment_right(
+        partial(segment_crop, _segment), right, disparity, RIG, tag, found
+    )
     sizes = size_views(found, right_found, disparity, right_disp, RIG)
     assert [s.sized_from for s in sizes[1:]] == [None] * (len(found) - 1)
     size = sizes[0]
@@ -140,7 +156,7 @@ def test_segment_right_hands_the_segmenter_a_crop_with_its_rig_and_tag_and_shift
         return [FruitletDetection.from_full_mask(sub, 0.5, False)]
 
     right = np.zeros((360, 480, 3), dtype=np.uint8)
-    found, warped, region = segment_right(fake, right, disparity, RIG, tag, left)
+    found, warped, region = segment_right(partial(segment_crop, fake), right, disparity, RIG, tag, left)
     x0, y0, x1, y1 = region
     assert seen["shape"][:2] == seen["disp"] == (y1 - y0, x1 - x0)
     assert seen["rig"] == crop_rig(RIG, region) and seen["rig"].doffs_px == RIG.doffs_px
@@ -153,7 +169,7 @@ def test_segment_right_hands_the_segmenter_a_crop_with_its_rig_and_tag_and_shift
     # no in-cluster detection: no region, nothing segmented
     other = [FruitletDetection.from_full_mask(mask, 0.9, False)]
     seen.clear()
-    assert segment_right(fake, right, disparity, RIG, tag, other)[0] == [] and not seen
+    assert segment_right(partial(segment_crop, fake), right, disparity, RIG, tag, other)[0] == [] and not seen
 
 
 def test_views_are_matched_one_to_one_within_a_third_of_the_radius():

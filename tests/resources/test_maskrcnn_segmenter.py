@@ -54,6 +54,21 @@ def test_segment_returns_the_networks_disjoint_detections(weights):
     assert all(d.score >= 0.9 for d in strict.segment(sample.image, disparity, RIG, FAR_TAG))
 
 
+def test_a_region_is_segmented_on_the_whole_image_and_keeps_what_is_centred_in_it(weights):
+    """The network resizes its input to a fixed size: the right view's region is not cropped (the
+    fruit would look larger than the network learned them), the whole image is segmented."""
+    seg = MaskRCNNSegmenter(weights_path=str(weights), score_threshold=0.3, device="cpu")
+    sample = disk_samples(1, seed=77)[0]
+    disparity = np.full((H, W), 20.0, dtype=np.float32)
+    every = seg.segment(sample.image, disparity, RIG, FAR_TAG)
+    x0, y0, x1, y1 = every[0].box_xyxy
+    region = (int(x0), int(y0), int(x1) + 1, int(y1) + 1)
+    inside = seg.segment_region(sample.image, disparity, RIG, FAR_TAG, region)
+    assert 1 <= len(inside) < len(every) or len(every) == 1
+    assert inside[0].origin == every[0].origin and inside[0].mask.shape == every[0].mask.shape
+    assert seg.segment_region(sample.image, disparity, RIG, FAR_TAG, (0, 0, 1, 1)) == []
+
+
 def test_tag_pixels_are_never_in_a_mask(weights):
     seg = MaskRCNNSegmenter(weights_path=str(weights), score_threshold=0.3, device="cpu")
     sample = disk_samples(1, seed=77)[0]
