@@ -32,8 +32,10 @@ abscise budget (:func:`~smallcrop_pipelines.evaluation.fruitlets.abscise_budget`
 in-cluster fruit with true sizes (the truth), the detected ones with true sizes, the sized ones
 with true sizes, the sized ones with the detector's sizes. So what detection and sizing alone do to
 the abscise percent is seen without the full Dagster run, and apart from association errors. It
-also prints the error of the growths themselves (:func:`growth_errors`) and, per day pair, how
-far Gaussian noise of that std alone moves the truth's abscise percent (:func:`noise_shift`).
+also prints the error of the growths themselves (:func:`growth_errors`), per day pair how far
+Gaussian noise of that std alone moves the truth's abscise percent (:func:`noise_shift`), and the
+pipeline's abscise-percent error per day pair averaged over the seasons (short and long
+intervals behave differently: noise decides the 2-day pairs, the sample the longer ones).
 
 ``--compare`` also runs the committed (``git show HEAD:``) version of the classical module on the
 same captures in the same process and prints both rows and the speed ratio. Never develop on
@@ -354,6 +356,13 @@ def print_growth(
     print(
         f"  {noise_label:<22} {table['noise_shift'].mean():+6.2f} ({table['noise_shift'].abs().mean():5.2f})"
     )
+    print(f"[{name}] per day pair over the seasons, sized with our sizes − truth: mean (mean absolute)")
+    diff = (table[f"{steps[3]}_ap"] - table["truth_ap"]).rename("d")
+    for (a, b), d in diff.groupby([table["start_day"], table["end_day"]]):
+        span = (pd.Timestamp(b) - pd.Timestamp(a)).days
+        print(
+            f"  {str(a)[5:]}/{str(b)[5:]} ({span} days, {len(d)} seasons) {d.mean():+6.2f} ({d.abs().mean():5.2f})"
+        )
     if errors.size:
         robust = 1.4826 * float(np.median(np.abs(errors - np.median(errors))))
         print(
@@ -392,7 +401,8 @@ def explain_misses(joined: pd.DataFrame, truth: pd.DataFrame, records: list[dict
     for (day, capture), group in misses.groupby(["day", "capture"]):
         rec = by_capture[(str(day), capture)]
         log: list[dict] = []
-        segment_fruitlets(rec["left"], rec["disparity"], rec["rig"], rec["tag"], explain=log)
+        light = linear_rgb(rec["left"], rec["rig"].encoding)  # as the resource (and `run`)
+        segment_fruitlets(light, rec["disparity"], rec["rig"], rec["tag"], explain=log)
         for _, m in group.iterrows():
             u, v = float(m["u_px"]), float(m["v_px"])
             d = rec["disparity"]

@@ -203,6 +203,14 @@ def _print_summary(summary, out: Path) -> int:
     )
     for relpath, reason in summary.failed:
         print(f"failed: {relpath}: {reason}", file=sys.stderr)
+    if summary.batch_failures and not summary.failed:
+        # every capture succeeded alone, so what failed was the batch itself: right, but slow
+        print(
+            f"smallcrop: warning: {len(summary.batch_failures)} batch(es) of captures failed as a whole "
+            f"and were re-run one capture at a time, which then all succeeded (slower than it should "
+            f"be; please report it); first reason: {summary.batch_failures[0]}",
+            file=sys.stderr,
+        )
     if summary.failed:
         first, reason = summary.failed[0]
         print(

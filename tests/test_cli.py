@@ -157,3 +157,20 @@ def test_simulate_fruitlets_writes_the_contract_layout(tmp_path, capsys):
     assert "--days must be YYYY-MM-DD" in capsys.readouterr().err
     assert main([*argv, "--encoding", "log"]) == 2
     assert "--encoding must be one of srgb, linear" in capsys.readouterr().err
+
+
+def test_a_batch_that_failed_as_a_whole_while_every_capture_succeeded_is_reported(tmp_path, capsys):
+    from smallcrop_pipelines.cli import _print_summary
+    from smallcrop_pipelines.runner import RunSummary
+
+    quiet = RunSummary(succeeded=["a", "b"])
+    assert _print_summary(quiet, tmp_path) == 0 and "warning" not in capsys.readouterr().err
+    slow = RunSummary(succeeded=["a", "b"], batch_failures=["fruitlet_sizes: table 'x': cannot stage"])
+    assert _print_summary(slow, tmp_path) == 0  # the results are right: not a failure
+    err = capsys.readouterr().err
+    assert "1 batch(es)" in err and "one capture at a time" in err and "cannot stage" in err
+    # when a capture did fail, its batch's fallback is the expected path: no warning
+    bad = RunSummary(
+        failed=[("c/broken", "left.png: cannot decode")], batch_failures=["left.png: cannot decode"]
+    )
+    assert _print_summary(bad, tmp_path) == 1 and "warning" not in capsys.readouterr().err

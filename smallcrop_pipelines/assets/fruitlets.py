@@ -297,7 +297,17 @@ def _sizes(context: dg.AssetExecutionContext, arrays: ArrayStoreResource, key: s
     }
     if len(sizes):
         metadata["sizes"] = markdown_table(
-            sizes[["detection_id", "in_cluster", "score", "diameter_px", "disparity_px", "diameter_mm"]]
+            sizes[
+                [
+                    "detection_id",
+                    "in_cluster",
+                    "score",
+                    "diameter_px",
+                    "disparity_px",
+                    "diameter_mm",
+                    "sized_from",
+                ]
+            ]
         )
     return CaptureOutput(
         metadata=metadata,
