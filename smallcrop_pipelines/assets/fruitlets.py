@@ -237,7 +237,9 @@ def _sizes(context: dg.AssetExecutionContext, arrays: ArrayStoreResource, key: s
     packed = arrays.read("fruitlet_masks", key)
     detections = unpack(packed)
     disp = arrays.read_array("disparities", key, "disparity_px")
-    region = mask_attrs.get("right_region")  # (stores written before the right view have none)
+    # the right view's disparity is warped again from the stored one (~15 ms on the region) rather
+    # than stored (a full-size float image per capture); stores from before the right view: none
+    region = mask_attrs.get("right_region")
     right_disp = None if region is None else right_view_disparity(disp, tuple(int(v) for v in region))
     sizes_of = size_views(detections, unpack(packed, prefix=RIGHT), disp, right_disp, rig)
     day, name = _day_and_name(frame_attrs)

@@ -76,7 +76,7 @@ def fruit_centre_camera(
     Returns:
         The centre, or all-NaN when fewer than ``min_points`` mask pixels have a valid disparity.
     """
-    xs, ys, d, _ = _valid_mask_pixels(det, disparity, rig)
+    xs, ys, d, _ = valid_mask_pixels(det, disparity, rig)
     if xs.size < max(1, min_points):
         return np.full(3, np.nan)
     z = rig.fx * rig.baseline_m / d
@@ -101,7 +101,7 @@ def depth_support(
     for a sliver: a mask with no pixel farther than ``half_window_px`` from its border (half the
     disparity's matching block, :func:`half_window_of`; 0 turns this off), whose disparity is its
     occluder's (module docstring)."""
-    xs, _, _, area = _valid_mask_pixels(det, disparity, rig)
+    xs, _, _, area = valid_mask_pixels(det, disparity, rig)
     if not area or (half_window_px > 0 and inscribed_radius_px(det.mask) <= half_window_px):
         return 0.0
     return xs.size / area
@@ -126,11 +126,11 @@ def half_window_of(backend: Mapping[str, Any] | None) -> float:
     return matching_half_window_px(int(backend["block_size_px"]), int(backend.get("downscale") or 1))
 
 
-def _valid_mask_pixels(
+def valid_mask_pixels(
     det: FruitletDetection, disparity: np.ndarray, rig: StereoRig
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
     """Full-image x, y and shifted disparity ``d + doffs`` (> 0) of the mask pixels with a valid
-    disparity, and the mask's area in px."""
+    disparity, and the mask's area in px (the part of the mask outside the image is cut)."""
     h, w = disparity.shape
     ox, oy = (int(v) for v in det.origin)
     mh, mw = det.mask.shape

@@ -18,7 +18,7 @@ Steps (all geometry from the left disparity; nothing is matched twice):
    land on one pixel the nearer wins; what the left camera did not see stays NaN). No second
    stereo match is run.
 3. :func:`segment_right`: the capture's own segmenter on that region of the right image, with
-   the warped disparity and the tag moved into the right image (:func:`right_view_tag`): the
+   the warped disparity and the tag moved into the right image (``TagDetection.shifted``): the
    classical one on the crop (:func:`segment_crop`, with the crop's rig), Mask R-CNN on the
    whole image, keeping what lies in the region (it resizes its input to a fixed size, so a crop
    would show it the fruit larger than it learned them); detections in whole-image pixels.
@@ -59,6 +59,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from smallcrop_pipelines.capture.rig import StereoRig
+from smallcrop_pipelines.fruitlets.centres import valid_mask_pixels
 from smallcrop_pipelines.fruitlets.detections import FruitletDetection
 from smallcrop_pipelines.fruitlets.sizing import FruitSize, combine_views, size_detection
 from smallcrop_pipelines.fruitlets.tags import TagDetection, tag_disparity
@@ -81,24 +82,11 @@ SegmentRegion = Callable[
 ]
 
 
-def detection_disparity(det: FruitletDetection, disparity: np.ndarray) -> float:
-    """The fruit's disparity (px): the largest finite disparity of its own mask (its nearest
+def detection_disparity(det: FruitletDetection, disparity: np.ndarray, rig: StereoRig) -> float:
+    """The fruit's disparity (px): the largest valid disparity of its own mask (its nearest
     surface), NaN when none."""
-    x0, y0 = det.origin
-    h, w = det.mask.shape
-    H, W = disparity.shape
-    xa, ya, xb, yb = max(x0, 0), max(y0, 0), min(x0 + w, W), min(y0 + h, H)
-    if xb <= xa or yb <= ya:
-        return float("nan")
-    win = disparity[ya:yb, xa:xb][det.mask[ya - y0 : yb - y0, xa - x0 : xb - x0]]
-    win = win[np.isfinite(win)]
-    return float(win.max()) if win.size else float("nan")
-
-
-def right_view_tag(tag: TagDetection, d_tag: float) -> TagDetection:
-    """The tag as the right camera sees it: every corner ``d_tag`` px to the left."""
-    shift = np.array([float(d_tag), 0.0])
-    return replace(tag, corners_px=tag.corners_px - shift, center_px=np.asarray(tag.center_px) - shift)
+    _, _, shifted, _ = valid_mask_pixels(det, disparity, rig)
+    return float(shifted.max()) - rig.doffs_px if shifted.size else float("nan")
 
 
 def right_region(
@@ -180,10 +168,11 @@ def segment_crop(
     segmenter whose scales come from the rig and the disparity, not from the image's size (the
     classical one)."""
     x0, y0, x1, y1 = region
-    shift = np.array([x0, y0], dtype=np.float64)
-    tag_crop = replace(tag, corners_px=tag.corners_px - shift, center_px=np.asarray(tag.center_px) - shift)
     found = segment(
-        np.ascontiguousarray(image[y0:y1, x0:x1]), disparity[y0:y1, x0:x1], crop_rig(rig, region), tag_crop
+        np.ascontiguousarray(image[y0:y1, x0:x1]),
+        disparity[y0:y1, x0:x1],
+        crop_rig(rig, region),
+        tag.shifted(-x0, -y0),
     )
     return [det.shifted(x0, y0) for det in found]
 
@@ -211,7 +200,7 @@ def segment_right(
         the warped disparity they were found and are sized with, and the region (None, and no
         detections, when no left detection has a disparity).
     """
-    d_left = [detection_disparity(det, disparity) for det in left]
+    d_left = [detection_disparity(det, disparity, rig) for det in left]
     d_tag = tag_disparity(tag, disparity)
     if not math.isfinite(d_tag):  # no disparity on the tag: it hangs beside the cluster
         own = [d for det, d in zip(left, d_left, strict=True) if det.in_cluster and math.isfinite(d)]
@@ -220,7 +209,7 @@ def segment_right(
     if region is None:
         return [], np.full(disparity.shape, np.nan, dtype=np.float32), None
     warped = right_view_disparity(disparity, region)
-    found = segment_region(right, warped, rig, right_view_tag(tag, d_tag), region)
+    found = segment_region(right, warped, rig, tag.shifted(-d_tag, 0.0), region)
     return found, warped, region
 
 
@@ -272,19 +261,12 @@ def size_views(
     right_sizes: list[FruitSize] = []
     if right and right_disparity is not None:
         right_sizes = [size_detection(det, right_disparity, rig, **sizing) for det in right]
-        uvd = np.array(
-            [
-                [
-                    s.u_px,
-                    s.v_px,
-                    s.disparity_px if math.isfinite(s.disparity_px) else detection_disparity(d, disparity),
-                ]
-                if d.in_cluster
-                else [s.u_px, s.v_px, math.nan]
-                for d, s in zip(left, sizes, strict=True)
-            ],
-            dtype=np.float64,
-        ).reshape(-1, 3)
+        uvd = np.array([[s.u_px, s.v_px, s.disparity_px] for s in sizes], dtype=np.float64).reshape(-1, 3)
+        for k, det in enumerate(left):
+            if not det.in_cluster:  # only the tagged cluster's fruit are looked for twice
+                uvd[k, 2] = math.nan
+            elif not math.isfinite(uvd[k, 2]):  # no disparity at the centre: the mask's own
+                uvd[k, 2] = detection_disparity(det, disparity, rig)
         twin = match_views(
             uvd,
             np.array([d.radius_px for d in left], dtype=np.float64),
