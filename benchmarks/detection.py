@@ -35,7 +35,9 @@ the abscise percent is seen without the full Dagster run, and apart from associa
 also prints the error of the growths themselves (:func:`growth_errors`), per day pair how far
 Gaussian noise of that std alone moves the truth's abscise percent (:func:`noise_shift`), and the
 pipeline's abscise-percent error per day pair averaged over the seasons (short and long
-intervals behave differently: noise decides the 2-day pairs, the sample the longer ones).
+intervals behave differently: noise decides the 2-day pairs, the sample the longer ones), each
+beside the noise-corrected percent (``growth_summary.abscise_percent_corrected``,
+:mod:`~smallcrop_pipelines.growth.noise`).
 
 ``--compare`` also runs the committed (``git show HEAD:``) version of the classical module on the
 same captures in the same process and prints both rows and the speed ratio. Never develop on
@@ -344,24 +346,39 @@ def print_growth(
     rows = []
     for b in table.itertuples(index=False):
         cells = [f"{getattr(b, f'{k}_ap'):5.1f} ({getattr(b, f'{k}_n'):.0f})" for k in steps]
+        corrected_cell = f"{getattr(b, f'{steps[3]}_apc'):5.1f}"
         rows.append(
-            [b.seed, f"{str(b.start_day)[5:]}/{str(b.end_day)[5:]}", *cells, f"{b.noise_shift:+5.1f}"]
+            [
+                b.seed,
+                f"{str(b.start_day)[5:]}/{str(b.end_day)[5:]}",
+                *cells,
+                f"{b.noise_shift:+5.1f}",
+                corrected_cell,
+            ]
         )
     noise_label = f"noise alone (σ {sigma:.2f} mm)"
-    print(pd.DataFrame(rows, columns=["seed", "days", *labels, noise_label]).to_string(index=False))
+    columns = ["seed", "days", *labels, noise_label, "our sizes, corrected"]
+    print(pd.DataFrame(rows, columns=columns).to_string(index=False))
     print(f"[{name}] over {len(table)} day pairs, step − truth in points: mean (mean absolute)")
     for k, label in zip(steps[1:], labels[1:], strict=True):
         diff = table[f"{k}_ap"] - table["truth_ap"]
         print(f"  {label:<22} {diff.mean():+6.2f} ({diff.abs().mean():5.2f})")
+    corrected = table[f"{steps[3]}_apc"] - table["truth_ap"]
+    print(f"  {'  the same, corrected':<22} {corrected.mean():+6.2f} ({corrected.abs().mean():5.2f})")
     print(
         f"  {noise_label:<22} {table['noise_shift'].mean():+6.2f} ({table['noise_shift'].abs().mean():5.2f})"
     )
-    print(f"[{name}] per day pair over the seasons, sized with our sizes − truth: mean (mean absolute)")
+    print(
+        f"[{name}] per day pair over the seasons, sized with our sizes − truth: mean (mean absolute); "
+        "noise-corrected"
+    )
     diff = (table[f"{steps[3]}_ap"] - table["truth_ap"]).rename("d")
     for (a, b), d in diff.groupby([table["start_day"], table["end_day"]]):
         span = (pd.Timestamp(b) - pd.Timestamp(a)).days
+        c = corrected[d.index]
         print(
             f"  {str(a)[5:]}/{str(b)[5:]} ({span} days, {len(d)} seasons) {d.mean():+6.2f} ({d.abs().mean():5.2f})"
+            f"; {c.mean():+6.2f} ({c.abs().mean():5.2f})"
         )
     if errors.size:
         robust = 1.4826 * float(np.median(np.abs(errors - np.median(errors))))

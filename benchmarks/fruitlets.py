@@ -357,6 +357,8 @@ def report(result, days: list[dt.date], timing: dict[str, float], steps: dict[st
                 g.abscise_percent_truth,
                 g.abscise_diff_points,
                 sampling_error_points(g.abscise_percent_truth, g.n_fruitlets_vision),
+                g.abscise_percent_corrected_vision,
+                g.abscise_corrected_diff_points,
             ]
         )
     out.append(
@@ -371,6 +373,8 @@ def report(result, days: list[dt.date], timing: dict[str, float], steps: dict[st
                 "truth AP %",
                 "AP diff (points)",
                 "sampling s.e. (points)",
+                "vision AP corrected %",
+                "corrected diff (points)",
             ],
             rows,
         )
@@ -378,7 +382,10 @@ def report(result, days: list[dt.date], timing: dict[str, float], steps: dict[st
     out.append(
         "\nSampling s.e.: the standard error of an abscise percent counted on `vision n` fruit drawn at "
         "random from fruit whose rate is the truth's, `100 √(p (1 − p) / n)`: the scatter that no "
-        "sizing can remove at that many fruit (the 2-point target is below it on this season).\n"
+        "sizing can remove at that many fruit (the 2-point target is below it on this season). "
+        "*Corrected*: the `growth_summary` column `abscise_percent_corrected`, Greene's rule with the "
+        "growth noise the season's own tracks imply taken out (`smallcrop_pipelines/growth/noise.py`; "
+        "not the contract's `abscise_percent`, which the targets below judge).\n"
     )
     out.append(
         f"\nThesis {THESIS_5_3[0]}: CVSP MFG {THESIS_5_3[1]} mm vs CM {THESIS_5_3[2]} mm, AP {THESIS_5_3[3]} % vs "
@@ -451,6 +458,7 @@ def report(result, days: list[dt.date], timing: dict[str, float], steps: dict[st
     growth = result.growth
     ap = growth["abscise_diff_points"].abs()
     pair_name, pair_ap = thesis_pair_ap(growth, days)
+    _, pair_apc = thesis_pair_ap(growth, days, "abscise_corrected_diff_points")
     checks = [
         (
             "detection recall on target fruit ≥ 95 %",
@@ -466,6 +474,11 @@ def report(result, days: list[dt.date], timing: dict[str, float], steps: dict[st
             f"abscise percent within 2 points of the truth's ({pair_name}, as Table 5.3)",
             f"{pair_ap:.2f} points",
             None if math.isnan(pair_ap) else pair_ap <= TARGET_AP_POINTS,
+        ),
+        (
+            f"noise-corrected abscise percent within 2 points ({pair_name}; not the target's column)",
+            f"{pair_apc:.2f} points",
+            None if math.isnan(pair_apc) else pair_apc <= TARGET_AP_POINTS,
         ),
         (
             "abscise percent within 2 points on every day pair (not a target; the spread)",
@@ -491,13 +504,14 @@ def report(result, days: list[dt.date], timing: dict[str, float], steps: dict[st
 # Running
 
 
-def thesis_pair_ap(growth, days: list[dt.date]) -> tuple[str, float]:
+def thesis_pair_ap(growth, days: list[dt.date], column: str = "abscise_diff_points") -> tuple[str, float]:
     """The thesis' day pair (Day 4–8: the second capture day to the last, where fruit are ≥ 6 mm)
-    and its abscise-percent difference, vision − truth, in points (absolute; NaN: no such row)."""
+    and its abscise-percent difference (``column`` of :func:`growth_comparison`'s frame; vision −
+    truth, points), absolute; NaN: no such row or no value."""
     labels = day_labels(days)
     first = days[1] if len(days) >= 3 else days[0]
     pair = growth[(growth["start_day"] == first) & (growth["end_day"] == days[-1])]
-    pair_ap = float(pair["abscise_diff_points"].abs().iloc[0]) if len(pair) else float("nan")
+    pair_ap = float(abs(pair[column].iloc[0])) if len(pair) else float("nan")
     return f"{labels[first]}–{labels[days[-1]].replace('Day ', '')}", pair_ap
 
 

@@ -105,13 +105,15 @@ def fruitlet_growth(context: dg.AssetExecutionContext, tables: TableStoreResourc
 
 @dg.asset(
     group_name=GROUP,
-    code_version="1",
+    code_version="2",
     deps=[fruitlet_growth],
     pool="duckdb_writer",
     kinds={"duckdb"},
 )
 def growth_summary(context: dg.AssetExecutionContext, tables: TableStoreResource) -> dg.MaterializeResult:
-    """Per source and pair of days: fruitlets kept, missing, outliers, MFG and abscise percent."""
+    """Per source and pair of days: fruitlets kept, missing, outliers, MFG and abscise percent;
+    beside them the growth noise the source's own tracks imply and the abscise percent with that
+    noise taken out (:mod:`~smallcrop_pipelines.growth.noise`; NULL with fewer than three days)."""
     metadata: dict[str, object] = {}
     for source in SOURCES:
         growth = tables.read("fruitlet_growth", where={"source": source})
@@ -119,7 +121,11 @@ def growth_summary(context: dg.AssetExecutionContext, tables: TableStoreResource
         tables.replace_partition("growth_summary", summary, key={"source": source})
         if len(summary):
             metadata[f"summary_{source}"] = markdown_table(summary)
-        context.log.info(f"{source}: {len(summary)} day pairs")
+        noise = summary["growth_noise_mm"].dropna()
+        context.log.info(
+            f"{source}: {len(summary)} day pairs"
+            + (f"; growth noise {float(noise.iloc[0]):.3f} mm (std)" if len(noise) else "; no noise estimate")
+        )
     return dg.MaterializeResult(metadata=metadata)
 
 

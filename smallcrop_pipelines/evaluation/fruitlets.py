@@ -433,7 +433,8 @@ def abscise_budget(
       mis-associated detections.
 
     Returns:
-        One row per (start_day, end_day) with ``<step>_n`` and ``<step>_ap`` for each step.
+        One row per (start_day, end_day) with ``<step>_n`` and ``<step>_ap`` for each step, and
+        ``<step>_apc``, its noise-corrected abscise percent (NaN where there is none).
     """
     tr = tracks.copy()
     tr["day"] = _days(tr["day"])
@@ -474,21 +475,32 @@ def abscise_budget(
     out: pd.DataFrame | None = None
     for step, frame in sets.items():
         f = frame[["start_day", "end_day", "n_fruitlets", "abscise_percent"]].copy()
+        f["abscise_percent_corrected"] = frame.get("abscise_percent_corrected", np.nan)
         f["start_day"], f["end_day"] = _days(f["start_day"]), _days(f["end_day"])
-        f = f.rename(columns={"n_fruitlets": f"{step}_n", "abscise_percent": f"{step}_ap"})
-        f[f"{step}_ap"] = pd.to_numeric(f[f"{step}_ap"], errors="coerce").astype(float)
+        f = f.rename(
+            columns={
+                "n_fruitlets": f"{step}_n",
+                "abscise_percent": f"{step}_ap",
+                "abscise_percent_corrected": f"{step}_apc",
+            }
+        )
+        for c in (f"{step}_ap", f"{step}_apc"):
+            f[c] = pd.to_numeric(f[c], errors="coerce").astype(float)
         out = f if out is None else out.merge(f, on=["start_day", "end_day"], how="outer")
     return out.sort_values(["start_day", "end_day"]).reset_index(drop=True)
 
 
 def growth_comparison(truth_summary: pd.DataFrame, vision_summary: pd.DataFrame) -> pd.DataFrame:
-    """Per day pair: kept fruit, MFG and abscise percent of the truth and of vision, side by side."""
+    """Per day pair: kept fruit, MFG and abscise percent of the truth and of vision, side by side,
+    and vision's noise-corrected abscise percent (``abscise_percent_corrected_vision``; NaN where
+    the summary has none) against the truth's own percent."""
     cols = ["start_day", "end_day", "n_fruitlets", "n_missing", "mfg_mm", "abscise_percent"]
 
     def prep(frame: pd.DataFrame) -> pd.DataFrame:
         f = frame[cols].copy()
+        f["abscise_percent_corrected"] = frame.get("abscise_percent_corrected", np.nan)
         f["start_day"], f["end_day"] = _days(f["start_day"]), _days(f["end_day"])
-        for c in ("mfg_mm", "abscise_percent"):
+        for c in ("mfg_mm", "abscise_percent", "abscise_percent_corrected"):
             f[c] = pd.to_numeric(f[c], errors="coerce").astype(float)
         return f
 
@@ -500,6 +512,9 @@ def growth_comparison(truth_summary: pd.DataFrame, vision_summary: pd.DataFrame)
     )
     out["mfg_diff_mm"] = out["mfg_mm_vision"] - out["mfg_mm_truth"]
     out["abscise_diff_points"] = out["abscise_percent_vision"] - out["abscise_percent_truth"]
+    out["abscise_corrected_diff_points"] = (
+        out["abscise_percent_corrected_vision"] - out["abscise_percent_truth"]
+    )
     return out.sort_values(["start_day", "end_day"]).reset_index(drop=True)
 
 

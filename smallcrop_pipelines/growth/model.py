@@ -44,6 +44,13 @@ where there is no growth. :func:`growth_summary` recomputes everything from ``gr
 same code, so the flags and the summary agree by construction, also on rows read back from the
 table store.
 
+``growth_summary`` carries two more columns beside the contract's: ``growth_noise_mm``, the std of
+a growth's measurement noise estimated from the season's own tracks, and
+``abscise_percent_corrected``, Greene's rule with that noise taken out
+(:mod:`~smallcrop_pipelines.growth.noise`; NULL where there is no estimate, e.g. a season of two
+capture days). ``abscise_percent`` itself is the rule on the measured growths, as the contract and
+the thesis define it.
+
 Output types (for :func:`~smallcrop_pipelines.storage.schema.validate_rows` and DuckDB): day
 columns hold :class:`datetime.date` (``object`` dtype), integers ``int64``, nullable doubles
 ``Float64`` and booleans ``boolean`` (``pd.NA`` for NULL), text ``str``.
@@ -60,6 +67,7 @@ from collections.abc import Iterable
 import numpy as np
 import pandas as pd
 
+from smallcrop_pipelines.growth.noise import corrected_abscise_percent, growth_noise, size_noise
 from smallcrop_pipelines.storage.schema import TABLES
 
 #: Growths with a Z-score magnitude above this are outliers (thesis §5.3.2, §5.3.4).
@@ -74,8 +82,9 @@ ABSCISE_FRACTION = 0.5
 #: Columns of :func:`fruitlet_growth`'s frame: the contract's (CONTRACTS.md §6, from the one
 #: registry in :mod:`smallcrop_pipelines.storage.schema`), then ``outlier``.
 GROWTH_COLUMNS: tuple[str, ...] = (*TABLES["fruitlet_growth"], "outlier")
-#: Columns of :func:`growth_summary`'s frame, in contract order.
-SUMMARY_COLUMNS: tuple[str, ...] = tuple(TABLES["growth_summary"])
+#: Columns of :func:`growth_summary`'s frame: the contract's, in its order, then the noise-corrected
+#: abscise percent and the noise it corrects for (:mod:`~smallcrop_pipelines.growth.noise`).
+SUMMARY_COLUMNS: tuple[str, ...] = (*TABLES["growth_summary"], "growth_noise_mm", "abscise_percent_corrected")
 #: The columns :func:`fruitlet_growth` needs in its input (more are ignored).
 MEASUREMENT_COLUMNS: tuple[str, ...] = ("track_id", "tag_id", "day", "diameter_mm")
 
@@ -262,12 +271,18 @@ def growth_summary(growth: pd.DataFrame) -> pd.DataFrame:
         raise ValueError("growth: column 'source' has a missing value")
     if np.isinf(g["growth_mm"].to_numpy(dtype=float)).any():
         raise ValueError("growth: column 'growth_mm' must be finite or NULL (got inf)")
+    sigma = _growth_noise_by_source(growth)
     rows: dict[str, list] = {name: [] for name in SUMMARY_COLUMNS}
     for (source, start, end), sub in g.groupby(["source", "start_day", "end_day"], sort=True):
         values = sub["growth_mm"].to_numpy(dtype=float)
         present = values[~np.isnan(values)]
         outlier, mfg, abscise = pair_statistics(present)
         n_kept = int((~outlier).sum())
+        noise = sigma.get(source)
+        rows["growth_noise_mm"].append(noise)
+        rows["abscise_percent_corrected"].append(
+            corrected_abscise_percent(present[~outlier], noise, TOP_PERCENT, ABSCISE_FRACTION)
+        )
         rows["source"].append(str(source))
         rows["start_day"].append(start)
         rows["end_day"].append(end)
@@ -286,8 +301,34 @@ def growth_summary(growth: pd.DataFrame) -> pd.DataFrame:
             "n_outliers": pd.Series(rows["n_outliers"], dtype="int64"),
             "mfg_mm": _nullable_float(rows["mfg_mm"]),
             "abscise_percent": _nullable_float(rows["abscise_percent"]),
+            "growth_noise_mm": _nullable_float(rows["growth_noise_mm"]),
+            "abscise_percent_corrected": _nullable_float(rows["abscise_percent_corrected"]),
         }
     )
+
+
+def _growth_noise_by_source(growth: pd.DataFrame) -> dict[object, float | None]:
+    """Per source, the std of a growth's noise from the diameters the growth rows carry (each
+    fruitlet's ``start_mm`` on every start day and ``end_mm`` on every end day); empty when the
+    rows lack ``track_id``, ``start_mm`` or ``end_mm``."""
+    if not {"track_id", "start_mm", "end_mm"} <= set(growth.columns) or not len(growth):
+        return {}
+    parts = []
+    for day, size in (("start_day", "start_mm"), ("end_day", "end_mm")):
+        parts.append(
+            pd.DataFrame(
+                {
+                    "source": growth["source"].to_numpy(),
+                    "track_id": growth["track_id"].astype(str).to_numpy(),
+                    "day": _as_dates(growth[day], day).to_numpy(),
+                    "diameter_mm": _as_floats(growth[size], size).to_numpy(),
+                }
+            )
+        )
+    sizes = pd.concat(parts, ignore_index=True)
+    sizes = sizes[np.isfinite(sizes["diameter_mm"].to_numpy(dtype=float))]
+    sizes = sizes.drop_duplicates(["source", "track_id", "day"])
+    return {source: growth_noise(size_noise(sub)) for source, sub in sizes.groupby("source", sort=False)}
 
 
 def growth_tables(measurements: pd.DataFrame, source: str) -> tuple[pd.DataFrame, pd.DataFrame]:

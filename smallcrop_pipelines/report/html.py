@@ -296,6 +296,8 @@ def render_html(
                     "vision_percent": "vision AP (%)",
                     "caliper_percent": "caliper AP (%)",
                     "difference_points": "vision − caliper (points)",
+                    "vision_percent_corrected": "vision AP, noise-corrected (%)",
+                    "caliper_percent_corrected": "caliper AP, noise-corrected (%)",
                     "vision_mfg_mm": "vision MFG (mm)",
                     "caliper_mfg_mm": "caliper MFG (mm)",
                     "vision_n": "vision n",

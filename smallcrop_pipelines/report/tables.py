@@ -150,6 +150,8 @@ ABSCISE_COLUMNS = (
     "vision_percent",
     "caliper_percent",
     "difference_points",
+    "vision_percent_corrected",
+    "caliper_percent_corrected",
     "vision_mfg_mm",
     "caliper_mfg_mm",
     "vision_n",
@@ -159,8 +161,9 @@ ABSCISE_COLUMNS = (
 
 def abscise_table(summary: pd.DataFrame) -> pd.DataFrame:
     """One row per day pair of ``growth_summary``: each source's ``abscise_percent``, ``mfg_mm``
-    and ``n_fruitlets`` side by side (NaN where a source has no row or NULL), and
-    ``difference_points`` = vision − caliper (percentage points)."""
+    and ``n_fruitlets`` side by side (NaN where a source has no row or NULL),
+    ``difference_points`` = vision − caliper (percentage points), and each source's
+    noise-corrected percent (``abscise_percent_corrected``; NaN where it has none)."""
     if summary.empty:
         return pd.DataFrame({c: pd.Series(dtype=object) for c in ABSCISE_COLUMNS})
     pairs = sorted(set(zip(summary["start_day"], summary["end_day"], strict=True)))
@@ -173,6 +176,7 @@ def abscise_table(summary: pd.DataFrame) -> pd.DataFrame:
             ]
             first = match.iloc[0] if len(match) else None
             row[f"{source}_percent"] = _float(first, "abscise_percent")
+            row[f"{source}_percent_corrected"] = _float(first, "abscise_percent_corrected")
             row[f"{source}_mfg_mm"] = _float(first, "mfg_mm")
             row[f"{source}_n"] = (
                 None if first is None or pd.isna(first["n_fruitlets"]) else int(first["n_fruitlets"])
@@ -186,7 +190,7 @@ def abscise_table(summary: pd.DataFrame) -> pd.DataFrame:
 
 
 def _float(row: pd.Series | None, column: str) -> float:
-    if row is None or pd.isna(row[column]):
+    if row is None or column not in row.index or pd.isna(row[column]):
         return float("nan")
     return float(row[column])
 

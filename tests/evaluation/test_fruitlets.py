@@ -241,6 +241,10 @@ def test_growth_side_by_side_with_the_model_on_truth():
     row = comp.iloc[0]
     assert row["mfg_diff_mm"] == pytest.approx(-0.1) and row["abscise_diff_points"] == pytest.approx(10.0)
     assert row["n_fruitlets_truth"] == 5 and row["n_fruitlets_vision"] == 4
+    assert np.isnan(row["abscise_corrected_diff_points"])  # a summary without the corrected column
+    vision["abscise_percent_corrected"] = [44.5, 1.0]
+    row = ev.growth_comparison(summary, vision).iloc[0]
+    assert row["abscise_corrected_diff_points"] == pytest.approx(4.5)  # vision's, against the truth's 40 %
 
 
 def test_vision_growth_recomputed_from_sizes_and_tracks():

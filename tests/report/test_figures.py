@@ -137,6 +137,11 @@ def test_abscise_table_is_the_summary_side_by_side():
             ].iloc[0]
             assert getattr(row, f"{source}_percent") == pytest.approx(match.abscise_percent)
             assert getattr(row, f"{source}_mfg_mm") == pytest.approx(match.mfg_mm)
+            corrected = getattr(row, f"{source}_percent_corrected")
+            if pd.isna(match.abscise_percent_corrected):  # this small season: too few tracks
+                assert np.isnan(corrected)
+            else:
+                assert corrected == pytest.approx(match.abscise_percent_corrected)
         # vision growths are SLOPE x the caliper ones: the same fruit fall below 50 % of the MFG
         assert row.vision_percent == pytest.approx(row.caliper_percent)
         assert row.difference_points == pytest.approx(0.0)
