@@ -398,7 +398,10 @@ def report(result, days: list[dt.date], timing: dict[str, float], steps: dict[st
             "Where the abscise-percent gap comes from (Greene's model on: every in-cluster fruit with true "
             "sizes; only the fruit the pipeline detected and tracked correctly on both days, true sizes; "
             "of those only the ones it sized on both days, true sizes; the same with the pipeline's sizes; "
-            "the pipeline):\n"
+            "the pipeline; its `abscise_percent_corrected`). The third column is what calipers on the "
+            "fruit the pipeline sized would give — the comparison of thesis Table 5.3 (fruit ids by "
+            "hand) — and the gap from it to the pipeline is the sizes' part; the gap from the truth to "
+            "it, which fruit are seen and sized:\n"
         )
         rows = []
         for b in budget.itertuples(index=False):
@@ -408,6 +411,7 @@ def report(result, days: list[dt.date], timing: dict[str, float], steps: dict[st
             rows.append(
                 [f"Day {pair}"]
                 + [f"{getattr(b, f'{step}_ap'):.1f} ({getattr(b, f'{step}_n'):.0f})" for step in BUDGET_STEPS]
+                + [f"{b.vision_apc:.1f}"]
             )
         out.append(
             md_table(
@@ -418,6 +422,7 @@ def report(result, days: list[dt.date], timing: dict[str, float], steps: dict[st
                     "tracked and sized, true sizes",
                     "tracked and sized, vision sizes",
                     "pipeline",
+                    "pipeline, noise-corrected",
                 ],
                 rows,
             )
@@ -485,6 +490,7 @@ def report(result, days: list[dt.date], timing: dict[str, float], steps: dict[st
             f"max {ap.max():.2f} points" if len(ap) else "–",
             bool(len(ap)) and ap.max() <= TARGET_AP_POINTS,
         ),
+        *same_fruit_checks(getattr(result, "budget", None), pair_name, days),
         (
             "end to end ≤ 1.0 s per 1440×1080 capture",
             f"{e2e / n:.3f} s"
@@ -502,6 +508,30 @@ def report(result, days: list[dt.date], timing: dict[str, float], steps: dict[st
 
 # --------------------------------------------------------------------------------------------
 # Running
+
+
+def same_fruit_checks(budget, pair_name: str, days: list[dt.date]) -> list[tuple[str, str, bool | None]]:
+    """Rows of the targets table that are not targets: the pipeline's abscise percent (as the
+    contract's column, and noise-corrected) against Greene's model on the true sizes of the fruit
+    it tracked and sized — what thesis Table 5.3 compares (vision and calipers on the same fruit):
+    |difference| on the thesis's day pair and the largest over all pairs."""
+    if budget is None or not len(budget):
+        return []
+    first = days[1] if len(days) >= 3 else days[0]
+    on_pair = (budget["start_day"] == first) & (budget["end_day"] == days[-1])
+    rows = []
+    for column, name in (("vision_ap", "abscise percent"), ("vision_apc", "noise-corrected abscise percent")):
+        diff = (budget[column] - budget["sized_truth_sizes_ap"]).abs()
+        at = float(diff[on_pair].iloc[0]) if on_pair.any() else float("nan")
+        rows.append(
+            (
+                f"{name} within 2 points of the same fruit's true sizes, {pair_name} and every pair "
+                "(not a target: Table 5.3's comparison)",
+                f"{pair_name} {at:.2f}, largest {diff.max():.2f} points",
+                None if math.isnan(at) else bool(at <= TARGET_AP_POINTS and diff.max() <= TARGET_AP_POINTS),
+            )
+        )
+    return rows
 
 
 def thesis_pair_ap(growth, days: list[dt.date], column: str = "abscise_diff_points") -> tuple[str, float]:

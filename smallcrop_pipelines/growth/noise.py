@@ -36,10 +36,10 @@ in-cluster fruit's true sizes, points):
 day pairs (9 seasons each)         measured growths    corrected
 =================================  ==================  =========
 all 54                             5.12                3.77
-2 days apart (Day 4–6, Day 6–8)    8.37                4.42
+2 days apart (Day 4–6, Day 6–8)    8.37                4.38
 3 days (Day 1–4)                   4.81                4.33
-4 days (Day 4–8, the thesis's)     3.78                4.02
-5 and 7 days                       3.19, 2.17          3.25, 2.17
+4 days (Day 4–8, the thesis's)     3.78                4.06
+5 and 7 days                       3.19, 2.17          3.26, 2.17
 =================================  ==================  =========
 
 So it takes out most of what noise does to the short intervals and leaves the long ones as they
@@ -133,7 +133,9 @@ def true_growth_distribution(growths: np.ndarray, sigma_mm: float) -> tuple[np.n
 
     Returns ``(grid, weights)``: grid points (mm, increasing) and their probabilities (sum 1).
     EM from uniform weights (:data:`EM_ITERATIONS`, :data:`EM_TOLERANCE`); the grid has
-    :data:`GRID_PER_SIGMA` points per σ over the growths' range widened by 3 σ each side.
+    :data:`GRID_PER_SIGMA` points per σ over the growths' range widened by 3 σ each side (at most
+    :data:`MAX_GRID`; a σ finer than the grid is widened to one step), and the growths are
+    counted at their nearest grid point.
 
     Raises:
         ValueError: no growths, a non-finite growth, or ``sigma_mm`` not positive.
@@ -148,17 +150,22 @@ def true_growth_distribution(growths: np.ndarray, sigma_mm: float) -> tuple[np.n
     grid = np.linspace(lo, hi, n_grid)
     # a noise finer than the grid (nearly exact sizes): as wide as one grid step, which keeps every
     # growth's likelihood above zero and leaves the estimate the growths' own distribution
-    width = max(sigma_mm, float(grid[1] - grid[0]) if n_grid > 1 else sigma_mm)
-    like = np.exp(-0.5 * ((g[:, None] - grid[None, :]) / width) ** 2)
+    step = float(grid[1] - grid[0]) if n_grid > 1 else sigma_mm
+    width = max(sigma_mm, step)
+    # the growths counted per grid point (each moved at most half a step, a twentieth of the
+    # noise): the work per EM iteration is then bounded by the grid, not by the season's size
+    at, counts = np.unique(np.clip(np.round((g - lo) / step), 0, n_grid - 1).astype(int), return_counts=True)
+    like = np.exp(-0.5 * ((grid[at][:, None] - grid[None, :]) / width) ** 2)
+    counts = counts.astype(float)
     w = np.full(n_grid, 1.0 / n_grid)
     previous = -math.inf
     for _ in range(EM_ITERATIONS):
         mix = like @ w
-        loglik = float(np.sum(np.log(mix)))
+        loglik = float(counts @ np.log(mix))
         if loglik - previous <= EM_TOLERANCE * abs(loglik):
             break
         previous = loglik
-        w = w * (like.T @ (1.0 / mix)) / g.size
+        w = w * (like.T @ (counts / mix)) / g.size
     return grid, w / w.sum()
 
 
