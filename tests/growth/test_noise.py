@@ -123,3 +123,17 @@ def test_summary_columns_null_on_a_two_day_season_and_per_source():
     _, summary = growth_tables(four, "vision")
     assert summary["growth_noise_mm"].notna().all() and summary["abscise_percent_corrected"].notna().all()
     assert summary["growth_noise_mm"].nunique() == 1  # one estimate per source and season
+
+
+def test_a_large_season_is_recovered_within_a_point_or_so():
+    """4000 growths (a grower's block), 15 % slow growers, a 0.2 mm growth noise: Greene's rule on
+    the measured growths is ~13 points high, the corrected percent within 1.5 of the true one."""
+    for seed in range(3):
+        rng = np.random.default_rng(seed)
+        slow = rng.random(4000) < 0.15
+        true = np.where(slow, rng.uniform(0.04, 0.16, 4000), rng.uniform(0.6, 1.2, 4000))
+        measured = true + rng.normal(0.0, 0.2, 4000)
+        outlier, _, _ = pair_statistics(measured)
+        corrected = corrected_abscise_percent(measured[~outlier], 0.2, TOP_PERCENT, ABSCISE_FRACTION)
+        assert greene_percent(measured) - greene_percent(true) > 10.0
+        assert corrected == pytest.approx(greene_percent(true), abs=1.5)
