@@ -56,6 +56,11 @@ contract's ``abscise_percent`` stays Greene's rule on the measured growths, and 
 stays at 0.8 for it; this estimate is the extra column ``abscise_percent_corrected`` beside it
 (with ``growth_noise_mm``).
 
+On the held-out benchmark season (BENCHMARKS.md, *Fruitlets*) it did the same against the same
+fruit's true sizes (every day pair within 2.0 points, mean 0.9 against 3.95 uncorrected) and was
+further from the whole season's percentage (6.2 against 4.9 points): it corrects the sizes'
+noise, not which fruit were sized.
+
 Pure numpy/pandas.
 """
 
