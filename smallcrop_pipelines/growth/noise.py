@@ -11,16 +11,19 @@ percent by +3.9 points on average, +8 to +10 on the 2-day pairs. This module est
 from the season itself and takes it out:
 
 1. :func:`size_noise` — the std of one size measurement's day-to-day error, from every track
-   measured on at least three days: a straight line through each such track's diameters against
-   the day, and the pooled residual variance ``Σ RSS / Σ (k − 2)`` (``k`` days of a track; the
-   unbiased estimate for independent errors). A growth's noise is then ``√2`` times it
-   (:func:`growth_noise`). Assumptions, said plainly: over the few days of a thinning window each
-   fruitlet's diameter grows about linearly (Greene's model itself reads growth over an interval
-   as a rate), and its size errors on different days are independent apart from a part shared by
-   all its days (which a line absorbs and a growth cancels). A fruitlet whose growth bends inside
-   the window adds its bend to the estimate, so the noise is over- rather than under-estimated
-   there, and the correction errs towards too strong. Two capture days give no residual: no
-   estimate, and the corrected column is NULL.
+   measured on at least three days: a smooth curve through each such track's diameters against
+   the day — a straight line for three days, a parabola for four or more — and the pooled
+   residual variance ``Σ RSS / Σ (k − p)`` (``k`` days of a track, ``p`` the curve's parameters;
+   the unbiased estimate for independent errors). A growth's noise is then ``√2`` times it
+   (:func:`growth_noise`). Assumptions, said plainly: within the window each fruitlet's diameter
+   follows such a curve (growth that slows or speeds up steadily is one; on synthetic seasons
+   whose growth rates fall by 30 % or 60 % over a week the parabola still found the noise to
+   within 1 %, a straight line over-estimated it by 15 % and 55 %, ``tests/growth/test_noise.py``),
+   and a size error's day-to-day part is independent between days (the part shared by all of a
+   fruit's days — its shape, seen alike — the curve absorbs and a growth cancels). A track of three
+   days whose growth bends adds its bend to the estimate, so the noise errs towards too large and
+   the correction towards too strong. Two capture days give no residual: no estimate, and the
+   corrected column is NULL.
 2. :func:`true_growth_distribution` — the distribution of true growths that best explains the
    measured ones given Gaussian noise of that std: the nonparametric maximum-likelihood estimate
    (Kiefer–Wolfowitz) on a grid, by EM.
@@ -29,37 +32,35 @@ from the season itself and takes it out:
 
 Measured on the nine development seasons above (perfect association; the detection benchmark's
 ``--growth --dump`` of 2026-12-25 through :func:`~smallcrop_pipelines.growth.model.growth_tables`,
-scratch script; mean absolute error of the abscise percent against Greene's rule on every
-in-cluster fruit's true sizes, points):
+scratch script; abscise percent − Greene's rule on every in-cluster fruit's true sizes, points,
+mean absolute over the nine seasons):
 
 =================================  ==================  =========
 day pairs (9 seasons each)         measured growths    corrected
 =================================  ==================  =========
-all 54                             5.12                3.77
-2 days apart (Day 4–6, Day 6–8)    8.37                4.38
-3 days (Day 1–4)                   4.81                4.33
-4 days (Day 4–8, the thesis's)     3.78                4.06
-5 and 7 days                       3.19, 2.17          3.26, 2.17
+all 54                             5.12                3.72
+2 days apart (Day 4–6, Day 6–8)    8.83, 7.91          4.87, 4.04
+3 days (Day 1–4)                   4.81                4.10
+4 days (Day 4–8, the thesis's)     3.78                3.87
+5 and 7 days                       3.19, 2.17          3.24, 2.17
 =================================  ==================  =========
 
 So it takes out most of what noise does to the short intervals and leaves the long ones as they
-were (there noise moves few fruit across the line); the sample — which fruit are sized at all —
-is the rest (the same fruit with their true sizes are 2.85 off on average) and no correction of
-sizes removes it. The estimated noise was 0.86–1.07 times the measured growth-error std per
-season (0.121–0.192 mm); variants of the estimate (the noise scaled by 0.85 or 1.3, an empirical
-rather than Gaussian noise shape, EM stopped after 100 iterations) gave 3.4–3.8 over the 54 pairs,
-while single pairs moved by a point or two (the estimate of a distribution from ~60 growths is
-coarse; its 92.5th percentile decides the MFG). With more, noisier sizes (the sizing rule's
-``min_outline_seen`` at 0.6 instead of 0.8) the measured growths' error grows to 6.32 and the
-corrected one falls to 2.95 (Day 4–8: 1.76): the correction makes a larger sample usable. The
-contract's ``abscise_percent`` stays Greene's rule on the measured growths, and the sizing rule
-stays at 0.8 for it; this estimate is the extra column ``abscise_percent_corrected`` beside it
-(with ``growth_noise_mm``).
-
-On the held-out benchmark season (BENCHMARKS.md, *Fruitlets*) it did the same against the same
-fruit's true sizes (every day pair within 2.0 points, mean 0.9 against 3.95 uncorrected) and was
-further from the whole season's percentage (6.2 against 4.9 points): it corrects the sizes'
-noise, not which fruit were sized.
+were (there noise moves few fruit across the line). The rest is the sample — which fruit are
+sized at all — which no correction of sizes removes: against Greene's rule on the *same* fruit's
+true sizes (what calipers on them would give) the mean absolute difference is 3.08 measured and
+1.41 corrected, 54 % and 76 % of the pairs within 2 points. The estimated noise was 0.93–1.24
+times the measured growth-error std per season (0.131–0.206 mm). Variants (with the straight
+line for every track, the first version: 3.77; its noise scaled by 0.85 or 1.3: 3.64, 3.40; an
+empirical rather than Gaussian noise shape: 3.51; EM stopped after 100 iterations: 3.52) all
+landed at 3.4–3.8 over the 54 pairs, while single pairs moved by a point or two (a distribution
+estimated from ~60 growths is coarse, and its 92.5th percentile decides the MFG). With more,
+noisier sizes (the sizing rule's ``min_outline_seen`` at 0.7 or 0.6 instead of 0.8) the measured
+growths' error grows to 5.71 and 6.32 and the corrected one falls to 3.25 and 2.93 (Day 4–8:
+2.16, 1.72): the correction makes a larger sample usable, but the contract's ``abscise_percent``
+(the benchmark's target) is Greene's rule on the measured growths and gets worse with it, so the
+rule stays at 0.8. This estimate is the extra column ``abscise_percent_corrected`` beside it
+(with ``growth_noise_mm``); the held-out benchmark season's numbers are in BENCHMARKS.md.
 
 Pure numpy/pandas.
 """
@@ -73,7 +74,7 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
-#: Fewest residual degrees of freedom (``Σ (k − 2)`` over tracks measured on ``k >= 3`` days) for
+#: Fewest residual degrees of freedom (``Σ (k − p)`` over tracks measured on ``k >= 3`` days) for
 #: a noise estimate: below it the estimate's own relative error exceeds about 15 %.
 MIN_NOISE_DOF = 20
 #: Fewest growths a day pair needs for a corrected abscise percent (a distribution of fewer is
@@ -107,22 +108,24 @@ def size_noise(sizes: pd.DataFrame, min_dof: int = MIN_NOISE_DOF) -> SizeNoise |
         min_dof: fewest residual degrees of freedom for an estimate.
 
     Returns:
-        The pooled residual std of a straight line per track (module docstring), or ``None`` when
-        the tracks with three or more days give fewer than ``min_dof`` degrees of freedom.
+        The pooled residual std of a line (three days) or parabola (four or more) per track
+        (module docstring), or ``None`` when the tracks with three or more days give fewer than
+        ``min_dof`` degrees of freedom.
     """
     rss, dof = 0.0, 0
     for _, track in sizes.groupby("track_id", sort=False):
         k = len(track)
-        if k < 3:
-            continue
         days = np.array([_ordinal(d) for d in track["day"]], dtype=float)
-        if np.unique(days).size < 2:
+        n_days = np.unique(days).size
+        if k < 3 or n_days < 2:
             continue
+        degree = 1 if n_days < 4 else 2  # a parabola takes up growth that slows or speeds up
         y = track["diameter_mm"].to_numpy(dtype=float)
-        design = np.column_stack([np.ones(k), days - days.mean()])
+        t = days - days.mean()
+        design = np.column_stack([t**p for p in range(degree + 1)])
         coef, *_ = np.linalg.lstsq(design, y, rcond=None)
         rss += float(np.sum((y - design @ coef) ** 2))
-        dof += k - 2
+        dof += k - degree - 1
     if dof < max(1, min_dof):
         return None
     return SizeNoise(math.sqrt(rss / dof), dof)

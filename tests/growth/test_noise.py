@@ -22,10 +22,13 @@ from smallcrop_pipelines.growth.noise import (
 DAYS = [dt.date(2021, 5, 18), dt.date(2021, 5, 21), dt.date(2021, 5, 23), dt.date(2021, 5, 25)]
 
 
-def season(rng: np.random.Generator, n: int, sigma_mm: float, days=DAYS, slow_share: float = 0.15):
-    """``n`` fruitlets of one tag growing linearly: a ``slow_share`` at 0.02–0.08 mm a day, the
-    rest at 0.3–0.6; each with an error shared by all its days (std 0.3 mm, a fruit's own shape)
-    and one of std ``sigma_mm`` per day. Returns (measurements, true rates in mm a day)."""
+def season(
+    rng: np.random.Generator, n: int, sigma_mm: float, days=DAYS, slow_share: float = 0.15, bend: float = 0.0
+):
+    """``n`` fruitlets of one tag: a ``slow_share`` growing at 0.02–0.08 mm a day, the rest at
+    0.3–0.6, each rate falling by the share ``bend`` of itself per week (0: linear growth); each
+    with an error shared by all its days (std 0.3 mm, a fruit's own shape) and one of std
+    ``sigma_mm`` per day. Returns (measurements, initial rates in mm a day)."""
     slow = rng.random(n) < slow_share
     rate = np.where(slow, rng.uniform(0.02, 0.08, n), rng.uniform(0.3, 0.6, n))
     start = rng.uniform(5.0, 7.0, n)
@@ -34,7 +37,7 @@ def season(rng: np.random.Generator, n: int, sigma_mm: float, days=DAYS, slow_sh
     for i in range(n):
         for day in days:
             t = (day - days[0]).days
-            size = start[i] + rate[i] * t + shared[i] + rng.normal(0.0, sigma_mm)
+            size = start[i] + rate[i] * (t - bend * t * t / 14.0) + shared[i] + rng.normal(0.0, sigma_mm)
             rows.append((f"3/{i}", 3, day, size))
     return pd.DataFrame(rows, columns=["track_id", "tag_id", "day", "diameter_mm"]), rate
 
@@ -48,9 +51,20 @@ def test_size_noise_recovers_the_independent_error_not_the_shared_one():
     rng = np.random.default_rng(11)
     measurements, _ = season(rng, 300, 0.12)
     noise = size_noise(measurements)
-    assert noise is not None and noise.dof == 300 * (len(DAYS) - 2)
-    assert noise.sigma_mm == pytest.approx(0.12, rel=0.08)  # the 0.3 mm shared error is not in it
+    assert noise is not None and noise.dof == 300 * (len(DAYS) - 3)  # a parabola per track of 4 days
+    assert noise.sigma_mm == pytest.approx(0.12, rel=0.1)  # the 0.3 mm shared error is not in it
     assert growth_noise(noise) == pytest.approx(np.sqrt(2) * noise.sigma_mm)
+
+
+@pytest.mark.parametrize("bend", [0.3, 0.6])
+def test_growth_that_slows_is_not_taken_for_noise(bend):
+    """Rates falling by 30 % or 60 % over the week: a parabola through four days absorbs the bend
+    (a straight line would read it as noise: +15 % and +55 % on these seasons)."""
+    rng = np.random.default_rng(21)
+    measurements, _ = season(rng, 300, 0.12, bend=bend)
+    noise = size_noise(measurements)
+    assert noise is not None and noise.dof == 300 * (len(DAYS) - 3)
+    assert noise.sigma_mm == pytest.approx(0.12, rel=0.1)
 
 
 def test_no_noise_estimate_from_two_days_or_too_few_tracks():
@@ -75,7 +89,7 @@ def test_correction_takes_the_noise_out_of_short_intervals():
         truth = greene_percent(rate * 2.0)
         errors_greene.append(float(row["abscise_percent"]) - truth)
         errors_corrected.append(float(row["abscise_percent_corrected"]) - truth)
-        assert row["growth_noise_mm"] == pytest.approx(np.sqrt(2) * 0.14, rel=0.15)
+        assert row["growth_noise_mm"] == pytest.approx(np.sqrt(2) * 0.14, rel=0.2)  # 120 dof: ±6.5 % s.e.
     greene, corrected = np.array(errors_greene), np.array(errors_corrected)
     assert greene.mean() > 5.0  # the bias being corrected is real in this setting
     assert np.abs(corrected).mean() < 0.5 * np.abs(greene).mean()
