@@ -15,8 +15,11 @@ Run ``.venv/bin/python benchmarks/fruitlets.py [--clusters 40] [--days 4] [--see
 4. reads the step durations per asset from the Dagster instance in ``DIR/out/.dagster``
    (STEP_START → STEP_SUCCESS of every run's event log);
 5. prints size statistics per day (Table 5.1), MAE/MAPE per day (Table 5.2), R², MFG and abscise
-   percent (Tables 5.3/5.5), per-module runtimes (Table 5.4), detection, classification and
-   association, each beside the thesis' numbers, and the issue's targets with PASS/FAIL;
+   percent (Tables 5.3/5.5; beside it the noise-corrected percent, ``growth_summary``'s
+   ``abscise_percent_corrected``, against the whole season and against the same fruit's true
+   sizes), per-module runtimes (Table 5.4), detection, classification and association, each
+   beside the thesis' numbers, and the issue's targets with PASS/FAIL (rows that are not
+   targets say so);
 6. times the work of ``fruitlet_tracks`` with each associator of ``--associators`` (default
    ``hungarian,gnn``) on the stored season, side by side in this process, with the association
    accuracy and abscise percent each one gives (*Associators side by side*).

@@ -52,7 +52,8 @@ true sizes (what calipers on them would give) the mean absolute difference is 3.
 1.41 corrected, 54 % and 76 % of the pairs within 2 points. The estimated noise was 0.93–1.24
 times the measured growth-error std per season (0.131–0.206 mm). Variants (with the straight
 line for every track, the first version: 3.77; its noise scaled by 0.85 or 1.3: 3.64, 3.40; an
-empirical rather than Gaussian noise shape: 3.51; EM stopped after 100 iterations: 3.52) all
+empirical rather than Gaussian noise shape: 3.51; EM stopped after 100 iterations: 3.52; a
+grid whose step is exactly σ/10 instead of the range cut into whole tenths of σ: 3.55) all
 landed at 3.4–3.8 over the 54 pairs, while single pairs moved by a point or two (a distribution
 estimated from ~60 growths is coarse, and its 92.5th percentile decides the MFG). With more,
 noisier sizes (the sizing rule's ``min_outline_seen`` at 0.7 or 0.6 instead of 0.8) the measured
@@ -146,19 +147,23 @@ def true_growth_distribution(growths: np.ndarray, sigma_mm: float) -> tuple[np.n
     counted at their nearest grid point.
 
     Raises:
-        ValueError: no growths, a non-finite growth, or ``sigma_mm`` not positive.
+        ValueError: no growths, a non-finite growth, or ``sigma_mm`` negative or not finite.
     """
     g = np.asarray(growths, dtype=float)
     if g.size == 0 or not np.isfinite(g).all():
         raise ValueError("true_growth_distribution needs finite growths")
-    if not (math.isfinite(sigma_mm) and sigma_mm > 0):
-        raise ValueError(f"sigma_mm must be positive (got {sigma_mm!r})")
+    if not (math.isfinite(sigma_mm) and sigma_mm >= 0):
+        raise ValueError(f"sigma_mm must be a number >= 0 (got {sigma_mm!r})")
     lo, hi = float(g.min()) - 3 * sigma_mm, float(g.max()) + 3 * sigma_mm
-    n_grid = min(MAX_GRID, int(math.ceil((hi - lo) / sigma_mm * GRID_PER_SIGMA)) + 1)
+    if hi == lo:  # one value and no noise
+        return np.array([lo]), np.array([1.0])
+    per_sigma = (hi - lo) / sigma_mm * GRID_PER_SIGMA if sigma_mm > 0 else math.inf
+    n_grid = MAX_GRID if math.isinf(per_sigma) else min(MAX_GRID, int(math.ceil(per_sigma)) + 1)
     grid = np.linspace(lo, hi, n_grid)
-    # a noise finer than the grid (nearly exact sizes): as wide as one grid step, which keeps every
-    # growth's likelihood above zero and leaves the estimate the growths' own distribution
-    step = float(grid[1] - grid[0]) if n_grid > 1 else sigma_mm
+    step = float(grid[1] - grid[0])
+    # a noise finer than the grid (nearly exact sizes, or none): as wide as one grid step, which
+    # keeps every growth's likelihood above zero and leaves the estimate the growths' own
+    # distribution
     width = max(sigma_mm, step)
     # the growths counted per grid point (each moved at most half a step, a twentieth of the
     # noise): the work per EM iteration is then bounded by the grid, not by the season's size

@@ -124,8 +124,8 @@ def test_bad_input_is_refused():
         true_growth_distribution(np.array([]), 0.1)
     with pytest.raises(ValueError, match="finite"):
         true_growth_distribution(np.array([1.0, np.nan]), 0.1)
-    with pytest.raises(ValueError, match="positive"):
-        true_growth_distribution(np.array([1.0, 2.0]), 0.0)
+    with pytest.raises(ValueError, match=">= 0"):
+        true_growth_distribution(np.array([1.0, 2.0]), -0.1)
 
 
 def test_summary_columns_null_on_a_two_day_season_and_per_source():
@@ -151,3 +151,22 @@ def test_a_large_season_is_recovered_within_a_point_or_so():
         corrected = corrected_abscise_percent(measured[~outlier], 0.2, TOP_PERCENT, ABSCISE_FRACTION)
         assert greene_percent(measured) - greene_percent(true) > 10.0
         assert corrected == pytest.approx(greene_percent(true), abs=1.5)
+
+
+def test_exact_sizes_give_greenes_percent_as_the_corrected_one():
+    """Sizes exactly on a line per fruit (made-up or rounded-off data): a noise of (nearly) zero,
+    and the corrected percent is the rule's own — also for a noise of exactly zero."""
+    rows = []
+    for i in range(30):  # growth i/10 mm a day: rates 0.0 .. 2.9
+        rows += [(f"2/{i}", 2, day, 10.0 + 0.1 * i * (day - DAYS[0]).days) for day in DAYS]
+    measurements = pd.DataFrame(rows, columns=["track_id", "tag_id", "day", "diameter_mm"])
+    _, summary = growth_tables(measurements, "caliper")
+    assert summary["growth_noise_mm"].tolist() == pytest.approx([0.0] * len(summary), abs=1e-9)
+    assert summary["abscise_percent_corrected"].tolist() == pytest.approx(
+        summary["abscise_percent"].tolist(), abs=100 / 30
+    )
+    growths = 0.1 * np.arange(30) * 3.0
+    assert corrected_abscise_percent(growths, 0.0, TOP_PERCENT, ABSCISE_FRACTION) == pytest.approx(
+        greene_percent(growths), abs=100 / 30
+    )
+    assert corrected_abscise_percent(np.full(12, 0.8), 0.0, TOP_PERCENT, ABSCISE_FRACTION) == 0.0
