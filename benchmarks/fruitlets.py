@@ -520,8 +520,7 @@ def same_fruit_checks(budget, pair_name: str, days: list[dt.date]) -> list[tuple
     |difference| on the thesis's day pair and the largest over all pairs."""
     if budget is None or not len(budget):
         return []
-    first = days[1] if len(days) >= 3 else days[0]
-    on_pair = (budget["start_day"] == first) & (budget["end_day"] == days[-1])
+    on_pair = on_thesis_pair(budget, days)
     rows = []
     for column, name in (("vision_ap", "abscise percent"), ("vision_apc", "noise-corrected abscise percent")):
         diff = (budget[column] - budget["sized_truth_sizes_ap"]).abs()
@@ -537,13 +536,21 @@ def same_fruit_checks(budget, pair_name: str, days: list[dt.date]) -> list[tuple
     return rows
 
 
+def on_thesis_pair(frame, days: list[dt.date]):
+    """Which rows of a per-day-pair frame (``start_day``, ``end_day``) are the thesis' day pair
+    (Day 4–8: the second capture day to the last, where fruit are ≥ 6 mm; the first to the last
+    with fewer than three days)."""
+    first = days[1] if len(days) >= 3 else days[0]
+    return (frame["start_day"] == first) & (frame["end_day"] == days[-1])
+
+
 def thesis_pair_ap(growth, days: list[dt.date], column: str = "abscise_diff_points") -> tuple[str, float]:
-    """The thesis' day pair (Day 4–8: the second capture day to the last, where fruit are ≥ 6 mm)
-    and its abscise-percent difference (``column`` of :func:`growth_comparison`'s frame; vision −
-    truth, points), absolute; NaN: no such row or no value."""
+    """The thesis' day pair (:func:`on_thesis_pair`) and its abscise-percent difference
+    (``column`` of :func:`growth_comparison`'s frame; vision − truth, points), absolute; NaN: no
+    such row or no value."""
     labels = day_labels(days)
     first = days[1] if len(days) >= 3 else days[0]
-    pair = growth[(growth["start_day"] == first) & (growth["end_day"] == days[-1])]
+    pair = growth[on_thesis_pair(growth, days)]
     pair_ap = float(abs(pair[column].iloc[0])) if len(pair) else float("nan")
     return f"{labels[first]}–{labels[days[-1]].replace('Day ', '')}", pair_ap
 

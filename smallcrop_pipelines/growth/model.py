@@ -271,7 +271,7 @@ def growth_summary(growth: pd.DataFrame) -> pd.DataFrame:
         raise ValueError("growth: column 'source' has a missing value")
     if np.isinf(g["growth_mm"].to_numpy(dtype=float)).any():
         raise ValueError("growth: column 'growth_mm' must be finite or NULL (got inf)")
-    sigma = _growth_noise_by_source(growth)
+    sigma = _growth_noise_by_source(growth, g)
     rows: dict[str, list] = {name: [] for name in SUMMARY_COLUMNS}
     for (source, start, end), sub in g.groupby(["source", "start_day", "end_day"], sort=True):
         values = sub["growth_mm"].to_numpy(dtype=float)
@@ -307,10 +307,11 @@ def growth_summary(growth: pd.DataFrame) -> pd.DataFrame:
     )
 
 
-def _growth_noise_by_source(growth: pd.DataFrame) -> dict[object, float | None]:
+def _growth_noise_by_source(growth: pd.DataFrame, cleaned: pd.DataFrame) -> dict[object, float | None]:
     """Per source, the std of a growth's noise from the diameters the growth rows carry (each
-    fruitlet's ``start_mm`` on every start day and ``end_mm`` on every end day); empty when the
-    rows lack ``track_id``, ``start_mm`` or ``end_mm``."""
+    fruitlet's ``start_mm`` on every start day and ``end_mm`` on every end day; ``cleaned``: the
+    rows' source and days as :func:`growth_summary` parsed them); empty when the rows lack
+    ``track_id``, ``start_mm`` or ``end_mm``."""
     if not {"track_id", "start_mm", "end_mm"} <= set(growth.columns) or not len(growth):
         return {}
     parts = []
@@ -318,9 +319,9 @@ def _growth_noise_by_source(growth: pd.DataFrame) -> dict[object, float | None]:
         parts.append(
             pd.DataFrame(
                 {
-                    "source": growth["source"].to_numpy(),
+                    "source": cleaned["source"].to_numpy(),
                     "track_id": growth["track_id"].astype(str).to_numpy(),
-                    "day": _as_dates(growth[day], day).to_numpy(),
+                    "day": cleaned[day].to_numpy(),
                     "diameter_mm": _as_floats(growth[size], size).to_numpy(),
                 }
             )
