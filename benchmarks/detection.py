@@ -380,6 +380,18 @@ def print_growth(
             f"  {str(a)[5:]}/{str(b)[5:]} ({span} days, {len(d)} seasons) {d.mean():+6.2f} ({d.abs().mean():5.2f})"
             f"; {c.mean():+6.2f} ({c.abs().mean():5.2f})"
         )
+    low, high = table[f"{steps[3]}_low"], table[f"{steps[3]}_high"]
+    has = low.notna() & high.notna()
+    inside = (table["truth_ap"] >= low) & (table["truth_ap"] <= high)
+    same = (table[f"{steps[2]}_ap"] >= low) & (table[f"{steps[2]}_ap"] <= high)
+    gap = (pd.to_datetime(table["end_day"]) - pd.to_datetime(table["start_day"])).dt.days
+    print(
+        f"[{name}] the sized fruit's 90 % sampling interval (growth_summary.abscise_percent_low/high) "
+        f"over {int(has.sum())} day pairs: holds the truth's percent in {100 * inside[has].mean():.0f} %, "
+        f"the same fruit's true-size percent in {100 * same[has].mean():.0f} %; mean width "
+        f"{(high - low)[has].mean():.1f} points; by days apart: "
+        + ", ".join(f"{g} days {100 * inside[has & (gap == g)].mean():.0f} %" for g in sorted(set(gap[has])))
+    )
     if errors.size:
         robust = 1.4826 * float(np.median(np.abs(errors - np.median(errors))))
         print(

@@ -362,6 +362,8 @@ def report(result, days: list[dt.date], timing: dict[str, float], steps: dict[st
                 sampling_error_points(g.abscise_percent_truth, g.n_fruitlets_vision),
                 g.abscise_percent_corrected_vision,
                 g.abscise_corrected_diff_points,
+                interval_cell(g.abscise_percent_low_vision, g.abscise_percent_high_vision),
+                {True: "yes", False: "no", None: "–"}[known_flag(g.truth_in_interval)],
             ]
         )
     out.append(
@@ -378,6 +380,8 @@ def report(result, days: list[dt.date], timing: dict[str, float], steps: dict[st
                 "sampling s.e. (points)",
                 "vision AP corrected %",
                 "corrected diff (points)",
+                "vision AP 90 % interval",
+                "truth inside",
             ],
             rows,
         )
@@ -388,7 +392,10 @@ def report(result, days: list[dt.date], timing: dict[str, float], steps: dict[st
         "sizing can remove at that many fruit (the 2-point target is below it on this season). "
         "*Corrected*: the `growth_summary` column `abscise_percent_corrected`, Greene's rule with the "
         "growth noise the season's own tracks imply taken out (`smallcrop_pipelines/growth/noise.py`; "
-        "not the contract's `abscise_percent`, which the targets below judge).\n"
+        "not the contract's `abscise_percent`, which the targets below judge). *90 % interval*: "
+        "`growth_summary.abscise_percent_low` .. `abscise_percent_high`, the pipeline's own sampling "
+        "interval (a bootstrap over the fruit it sized; `smallcrop_pipelines/growth/model.py`), which "
+        "does not cover measurement noise.\n"
     )
     out.append(
         f"\nThesis {THESIS_5_3[0]}: CVSP MFG {THESIS_5_3[1]} mm vs CM {THESIS_5_3[2]} mm, AP {THESIS_5_3[3]} % vs "
@@ -467,6 +474,8 @@ def report(result, days: list[dt.date], timing: dict[str, float], steps: dict[st
     ap = growth["abscise_diff_points"].abs()
     pair_name, pair_ap = thesis_pair_ap(growth, days)
     _, pair_apc = thesis_pair_ap(growth, days, "abscise_corrected_diff_points")
+    inside = growth.loc[on_thesis_pair(growth, days), "truth_in_interval"]
+    pair_in = known_flag(inside.iloc[0]) if len(inside) else None
     checks = [
         (
             "detection recall on target fruit ≥ 95 %",
@@ -492,6 +501,11 @@ def report(result, days: list[dt.date], timing: dict[str, float], steps: dict[st
             "abscise percent within 2 points on every day pair (not a target; the spread)",
             f"max {ap.max():.2f} points" if len(ap) else "–",
             bool(len(ap)) and ap.max() <= TARGET_AP_POINTS,
+        ),
+        (
+            f"truth's abscise percent inside the pipeline's 90 % sampling interval ({pair_name}; not a target)",
+            "–" if pair_in is None else ("inside" if pair_in else "outside"),
+            pair_in,
         ),
         *same_fruit_checks(getattr(result, "budget", None), pair_name, days),
         (
@@ -534,6 +548,19 @@ def same_fruit_checks(budget, pair_name: str, days: list[dt.date]) -> list[tuple
             )
         )
     return rows
+
+
+def interval_cell(low: float, high: float) -> str:
+    """``low–high`` (one decimal), or ``–`` without an interval (NaN)."""
+    return "–" if math.isnan(low) or math.isnan(high) else f"{low:.1f}–{high:.1f}"
+
+
+def known_flag(value) -> bool | None:
+    """A nullable boolean cell as ``True``/``False``, or ``None`` where it is NA."""
+    try:
+        return bool(value)
+    except TypeError:  # pd.NA
+        return None
 
 
 def on_thesis_pair(frame, days: list[dt.date]):

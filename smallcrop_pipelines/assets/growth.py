@@ -105,7 +105,7 @@ def fruitlet_growth(context: dg.AssetExecutionContext, tables: TableStoreResourc
 
 @dg.asset(
     group_name=GROUP,
-    code_version="2",
+    code_version="3",
     deps=[fruitlet_growth],
     pool="duckdb_writer",
     kinds={"duckdb"},
@@ -113,7 +113,9 @@ def fruitlet_growth(context: dg.AssetExecutionContext, tables: TableStoreResourc
 def growth_summary(context: dg.AssetExecutionContext, tables: TableStoreResource) -> dg.MaterializeResult:
     """Per source and pair of days: fruitlets kept, missing, outliers, MFG and abscise percent;
     beside them the growth noise the source's own tracks imply and the abscise percent with that
-    noise taken out (:mod:`~smallcrop_pipelines.growth.noise`; NULL with fewer than three days)."""
+    noise taken out (:mod:`~smallcrop_pipelines.growth.noise`; NULL with fewer than three days),
+    and the abscise percent's 90 % sampling interval (``abscise_percent_low`` / ``_high``;
+    :func:`~smallcrop_pipelines.growth.model.abscise_interval`)."""
     metadata: dict[str, object] = {}
     for source in SOURCES:
         growth = tables.read("fruitlet_growth", where={"source": source})

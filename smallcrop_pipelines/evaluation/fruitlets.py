@@ -433,8 +433,9 @@ def abscise_budget(
       mis-associated detections.
 
     Returns:
-        One row per (start_day, end_day) with ``<step>_n`` and ``<step>_ap`` for each step, and
-        ``<step>_apc``, its noise-corrected abscise percent (NaN where there is none).
+        One row per (start_day, end_day) with ``<step>_n`` and ``<step>_ap`` for each step,
+        ``<step>_apc``, its noise-corrected abscise percent, and ``<step>_low`` .. ``<step>_high``,
+        the abscise percent's 90 % sampling interval (NaN where there is none).
     """
     tr = tracks.copy()
     tr["day"] = _days(tr["day"])
@@ -475,16 +476,19 @@ def abscise_budget(
     out: pd.DataFrame | None = None
     for step, frame in sets.items():
         f = frame[["start_day", "end_day", "n_fruitlets", "abscise_percent"]].copy()
-        f["abscise_percent_corrected"] = frame.get("abscise_percent_corrected", np.nan)
+        for c in ("abscise_percent_corrected", "abscise_percent_low", "abscise_percent_high"):
+            f[c] = frame.get(c, np.nan)
         f["start_day"], f["end_day"] = _days(f["start_day"]), _days(f["end_day"])
         f = f.rename(
             columns={
                 "n_fruitlets": f"{step}_n",
                 "abscise_percent": f"{step}_ap",
                 "abscise_percent_corrected": f"{step}_apc",
+                "abscise_percent_low": f"{step}_low",
+                "abscise_percent_high": f"{step}_high",
             }
         )
-        for c in (f"{step}_ap", f"{step}_apc"):
+        for c in (f"{step}_ap", f"{step}_apc", f"{step}_low", f"{step}_high"):
             f[c] = pd.to_numeric(f[c], errors="coerce").astype(float)
         out = f if out is None else out.merge(f, on=["start_day", "end_day"], how="outer")
     return out.sort_values(["start_day", "end_day"]).reset_index(drop=True)
@@ -492,15 +496,19 @@ def abscise_budget(
 
 def growth_comparison(truth_summary: pd.DataFrame, vision_summary: pd.DataFrame) -> pd.DataFrame:
     """Per day pair: kept fruit, MFG and abscise percent of the truth and of vision, side by side,
-    and vision's noise-corrected abscise percent (``abscise_percent_corrected_vision``; NaN where
-    the summary has none) against the truth's own percent."""
+    vision's noise-corrected abscise percent (``abscise_percent_corrected_vision``) and its sampling
+    interval (``abscise_percent_low_vision`` .. ``abscise_percent_high_vision``; NaN where the
+    summary has none) against the truth's own percent, and ``truth_in_interval`` (NA without an
+    interval)."""
     cols = ["start_day", "end_day", "n_fruitlets", "n_missing", "mfg_mm", "abscise_percent"]
+    extra = ("abscise_percent_corrected", "abscise_percent_low", "abscise_percent_high")
 
     def prep(frame: pd.DataFrame) -> pd.DataFrame:
         f = frame[cols].copy()
-        f["abscise_percent_corrected"] = frame.get("abscise_percent_corrected", np.nan)
+        for c in extra:
+            f[c] = frame.get(c, np.nan)
         f["start_day"], f["end_day"] = _days(f["start_day"]), _days(f["end_day"])
-        for c in ("mfg_mm", "abscise_percent", "abscise_percent_corrected"):
+        for c in ("mfg_mm", "abscise_percent", *extra):
             f[c] = pd.to_numeric(f[c], errors="coerce").astype(float)
         return f
 
@@ -514,6 +522,13 @@ def growth_comparison(truth_summary: pd.DataFrame, vision_summary: pd.DataFrame)
     out["abscise_diff_points"] = out["abscise_percent_vision"] - out["abscise_percent_truth"]
     out["abscise_corrected_diff_points"] = (
         out["abscise_percent_corrected_vision"] - out["abscise_percent_truth"]
+    )
+    low, high, truth = (
+        out[c] for c in ("abscise_percent_low_vision", "abscise_percent_high_vision", "abscise_percent_truth")
+    )
+    inside = (truth >= low) & (truth <= high)
+    out["truth_in_interval"] = pd.Series(inside, dtype="boolean").mask(
+        low.isna() | high.isna() | truth.isna()
     )
     return out.sort_values(["start_day", "end_day"]).reset_index(drop=True)
 

@@ -51,6 +51,15 @@ a growth's measurement noise estimated from the season's own tracks, and
 capture days). ``abscise_percent`` itself is the rule on the measured growths, as the contract and
 the thesis define it.
 
+And two more, ``abscise_percent_low`` and ``abscise_percent_high``: a 90 % interval for
+``abscise_percent`` from the sampling of fruitlets alone (:func:`abscise_interval`; a bootstrap over
+the pair's fruitlets, each resample through all the rules above). A grower samples some fruitlets
+of a block; the interval says how far another sample of as many fruitlets of the same block could
+put the percentage. It is wide for the samples of a few dozen fruitlets that one capture per
+cluster sizes (about ±9 points at 60 fruitlets and 15 %), and it does not cover measurement noise
+(which moves the percentage up over short intervals: :mod:`~smallcrop_pipelines.growth.noise`) nor
+a sample that is not a random one of the block's fruitlets.
+
 Output types (for :func:`~smallcrop_pipelines.storage.schema.validate_rows` and DuckDB): day
 columns hold :class:`datetime.date` (``object`` dtype), integers ``int64``, nullable doubles
 ``Float64`` and booleans ``boolean`` (``pd.NA`` for NULL), text ``str``.
@@ -83,8 +92,22 @@ ABSCISE_FRACTION = 0.5
 #: registry in :mod:`smallcrop_pipelines.storage.schema`), then ``outlier``.
 GROWTH_COLUMNS: tuple[str, ...] = (*TABLES["fruitlet_growth"], "outlier")
 #: Columns of :func:`growth_summary`'s frame: the contract's, in its order, then the noise-corrected
-#: abscise percent and the noise it corrects for (:mod:`~smallcrop_pipelines.growth.noise`).
-SUMMARY_COLUMNS: tuple[str, ...] = (*TABLES["growth_summary"], "growth_noise_mm", "abscise_percent_corrected")
+#: abscise percent and the noise it corrects for (:mod:`~smallcrop_pipelines.growth.noise`), then the
+#: sampling interval of the abscise percent (:func:`abscise_interval`).
+SUMMARY_COLUMNS: tuple[str, ...] = (
+    *TABLES["growth_summary"],
+    "growth_noise_mm",
+    "abscise_percent_corrected",
+    "abscise_percent_low",
+    "abscise_percent_high",
+)
+#: The abscise percent's sampling interval (:func:`abscise_interval`): its coverage, the bootstrap
+#: resamples it is taken from, their random seed (fixed: a re-run gives the same interval), and the
+#: fewest growths a day pair needs for one.
+INTERVAL_LEVEL = 0.9
+BOOTSTRAP_RESAMPLES = 1000
+BOOTSTRAP_SEED = 0
+MIN_GROWTHS_FOR_INTERVAL = 10
 #: The columns :func:`fruitlet_growth` needs in its input (more are ignored).
 MEASUREMENT_COLUMNS: tuple[str, ...] = ("track_id", "tag_id", "day", "diameter_mm")
 
@@ -156,6 +179,45 @@ def pair_statistics(growths: Iterable[float]) -> tuple[np.ndarray, float | None,
     if mfg is None:
         return outlier, None, np.zeros(len(g), dtype=bool)
     return outlier, mfg, (~outlier) & (g < ABSCISE_FRACTION * mfg)
+
+
+def abscise_interval(
+    growths: Iterable[float],
+    level: float = INTERVAL_LEVEL,
+    resamples: int = BOOTSTRAP_RESAMPLES,
+    seed: int = BOOTSTRAP_SEED,
+) -> tuple[float, float] | None:
+    """A ``level`` interval (percentile bootstrap) for the abscise percent of one day pair, from
+    the sampling of fruitlets: ``resamples`` times, as many growths drawn with replacement from
+    ``growths``, each resample through :func:`pair_statistics` (outliers, MFG and the rule all
+    recomputed); the interval runs between the ``(1 ∓ level) / 2`` quantiles of the resamples'
+    percentages. ``None`` with fewer than :data:`MIN_GROWTHS_FOR_INTERVAL` growths.
+
+    Deterministic: the growths are sorted before resampling and the seed is fixed, so the same
+    growths in any order give the same interval.
+
+    Args:
+        growths: the finite growths (mm) of the fruitlets measured on both days, outliers included
+            (each resample applies the outlier rule to itself).
+
+    Raises:
+        ValueError: ``level`` not in (0, 1) or ``resamples`` < 1.
+    """
+    if not 0.0 < level < 1.0:
+        raise ValueError(f"level must lie in (0, 1) (got {level!r})")
+    if resamples < 1:
+        raise ValueError(f"resamples must be at least 1 (got {resamples!r})")
+    g = np.sort(np.asarray(list(growths) if not isinstance(growths, np.ndarray) else growths, dtype=float))
+    if g.size < MIN_GROWTHS_FOR_INTERVAL:
+        return None
+    rng = np.random.default_rng(seed)
+    percents = np.empty(resamples)
+    for b in range(resamples):
+        outlier, mfg, abscise = pair_statistics(g[rng.integers(0, g.size, g.size)])
+        kept = int((~outlier).sum())
+        percents[b] = 100.0 * int(abscise.sum()) / kept if mfg is not None and kept else np.nan
+    low, high = np.nanquantile(percents, [(1.0 - level) / 2.0, (1.0 + level) / 2.0])
+    return float(low), float(high)
 
 
 # --------------------------------------------------------------------------------------------
@@ -291,6 +353,9 @@ def growth_summary(growth: pd.DataFrame) -> pd.DataFrame:
         rows["n_outliers"].append(int(outlier.sum()))
         rows["mfg_mm"].append(mfg)
         rows["abscise_percent"].append(None if mfg is None else 100.0 * int(abscise.sum()) / n_kept)
+        interval = abscise_interval(present)
+        rows["abscise_percent_low"].append(None if interval is None else interval[0])
+        rows["abscise_percent_high"].append(None if interval is None else interval[1])
     return pd.DataFrame(
         {
             "source": pd.Series(rows["source"], dtype=str),
@@ -303,6 +368,8 @@ def growth_summary(growth: pd.DataFrame) -> pd.DataFrame:
             "abscise_percent": _nullable_float(rows["abscise_percent"]),
             "growth_noise_mm": _nullable_float(rows["growth_noise_mm"]),
             "abscise_percent_corrected": _nullable_float(rows["abscise_percent_corrected"]),
+            "abscise_percent_low": _nullable_float(rows["abscise_percent_low"]),
+            "abscise_percent_high": _nullable_float(rows["abscise_percent_high"]),
         }
     )
 

@@ -34,7 +34,7 @@ SOURCES: tuple[str, ...] = ("vision", "caliper")
 _DAY_COLUMNS = ("day", "start_day", "end_day")
 _FLOAT_COLUMNS = (
     *("diameter_mm", "start_mm", "end_mm", "growth_mm", "mfg_mm", "abscise_percent", "score"),
-    *("abscise_percent_corrected", "growth_noise_mm"),
+    *("abscise_percent_corrected", "growth_noise_mm", "abscise_percent_low", "abscise_percent_high"),
 )
 _INT_COLUMNS = ("tag_id", "detection_id", "n_fruitlets", "n_missing", "n_outliers")
 

@@ -320,7 +320,9 @@ def abscise_figure(data: ReportData) -> ReportFigure:
     title = "Predicted to abscise: vision vs caliper"
     caption = (
         "Share of kept fruitlets growing less than 50 % of the MFG, per day pair and source "
-        "(growth_summary.abscise_percent; the table below gives the same values)."
+        "(growth_summary.abscise_percent; the table below gives the same values); the whiskers span "
+        "its 90 % sampling interval (abscise_percent_low .. abscise_percent_high: where another sample "
+        "of as many fruitlets could put it; not measurement noise)."
     )
     table = abscise_table(data.growth_summary)
     present = [s for s in SOURCES if len(table) and table[f"{s}_percent"].notna().any()]
@@ -339,6 +341,14 @@ def abscise_figure(data: ReportData) -> ReportFigure:
             offset = (k - (len(SOURCES) - 1) / 2) * width
             heights = np.nan_to_num(values, nan=0.0)
             bars = ax.bar(x + offset, heights, width * 0.95, color=COLOURS[source], label=LABELS[source])
+            low = table[f"{source}_percent_low"].to_numpy(dtype=float)
+            high = table[f"{source}_percent_high"].to_numpy(dtype=float)
+            has = np.isfinite(low) & np.isfinite(high) & np.isfinite(values)
+            if has.any():  # the 90 % sampling interval (growth_summary.abscise_percent_low/high)
+                below = np.clip(values[has] - low[has], 0, None)
+                above = np.clip(high[has] - values[has], 0, None)
+                ax.errorbar(x[has] + offset, values[has], yerr=[below, above], fmt="none",
+                            ecolor="0.25", elinewidth=0.8, capsize=2)  # fmt: skip
             for bar, value in zip(bars, values, strict=True):
                 text = "—" if np.isnan(value) else f"{value:.1f}"
                 ax.annotate(text, (bar.get_x() + bar.get_width() / 2, bar.get_height()),

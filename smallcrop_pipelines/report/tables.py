@@ -150,6 +150,10 @@ ABSCISE_COLUMNS = (
     "vision_percent",
     "caliper_percent",
     "difference_points",
+    "vision_percent_low",
+    "vision_percent_high",
+    "caliper_percent_low",
+    "caliper_percent_high",
     "vision_percent_corrected",
     "caliper_percent_corrected",
     "vision_mfg_mm",
@@ -163,7 +167,8 @@ def abscise_table(summary: pd.DataFrame) -> pd.DataFrame:
     """One row per day pair of ``growth_summary``: each source's ``abscise_percent``, ``mfg_mm``
     and ``n_fruitlets`` side by side (NaN where a source has no row or NULL),
     ``difference_points`` = vision − caliper (percentage points), and each source's
-    noise-corrected percent (``abscise_percent_corrected``; NaN where it has none)."""
+    noise-corrected percent (``abscise_percent_corrected``) and the 90 % sampling interval of its
+    ``abscise_percent`` (``abscise_percent_low`` .. ``abscise_percent_high``; NaN where it has none)."""
     if summary.empty:
         return pd.DataFrame({c: pd.Series(dtype=object) for c in ABSCISE_COLUMNS})
     pairs = sorted(set(zip(summary["start_day"], summary["end_day"], strict=True)))
@@ -177,6 +182,8 @@ def abscise_table(summary: pd.DataFrame) -> pd.DataFrame:
             first = match.iloc[0] if len(match) else None
             row[f"{source}_percent"] = _float(first, "abscise_percent")
             row[f"{source}_percent_corrected"] = _float(first, "abscise_percent_corrected")
+            row[f"{source}_percent_low"] = _float(first, "abscise_percent_low")
+            row[f"{source}_percent_high"] = _float(first, "abscise_percent_high")
             row[f"{source}_mfg_mm"] = _float(first, "mfg_mm")
             row[f"{source}_n"] = (
                 None if first is None or pd.isna(first["n_fruitlets"]) else int(first["n_fruitlets"])

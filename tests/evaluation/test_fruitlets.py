@@ -245,6 +245,12 @@ def test_growth_side_by_side_with_the_model_on_truth():
     vision["abscise_percent_corrected"] = [44.5, 1.0]
     row = ev.growth_comparison(summary, vision).iloc[0]
     assert row["abscise_corrected_diff_points"] == pytest.approx(4.5)  # vision's, against the truth's 40 %
+    assert pd.isna(row["truth_in_interval"])  # no interval columns
+    vision["abscise_percent_low"], vision["abscise_percent_high"] = [30.0, 0.0], [55.0, 9.0]
+    row = ev.growth_comparison(summary, vision).iloc[0]
+    assert row["abscise_percent_low_vision"] == 30.0 and bool(row["truth_in_interval"])  # 40 in 30..55
+    vision["abscise_percent_low"] = [41.0, 0.0]
+    assert not ev.growth_comparison(summary, vision).iloc[0]["truth_in_interval"]
 
 
 def test_vision_growth_recomputed_from_sizes_and_tracks():
@@ -309,6 +315,13 @@ def test_benchmark_report_formats_every_table():
         assert heading in text
     assert "| Day 1–4 |" in text and "RAFT-Stereo" in text and "0.750 s" in text  # 1.5 s / 2 captures
     assert "| detection recall on target fruit ≥ 95 % | 100.0 % | PASS |" in text
+    # the hand-made season's two fruit are too few for a sampling interval
+    assert (
+        "vision AP 90 % interval" in text
+        and "sampling interval (Day 1–4; not a target) | – | not measured" in text
+    )
+    assert bench.interval_cell(2.0, 17.25) == "2.0–17.2" and bench.interval_cell(float("nan"), 3.0) == "–"
+    assert bench.known_flag(pd.NA) is None and bench.known_flag(np.True_) is True
     assert bench.season_days("4") == list(bench.THESIS_DAYS)
     assert bench.season_days("2021-05-01,2021-05-09") == ["2021-05-01", "2021-05-09"]
     assert len(bench.season_days("6")) == 6

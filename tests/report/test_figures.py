@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import struct
 import zlib
 
@@ -142,6 +143,9 @@ def test_abscise_table_is_the_summary_side_by_side():
                 assert np.isnan(corrected)
             else:
                 assert corrected == pytest.approx(match.abscise_percent_corrected)
+            for end in ("low", "high"):
+                value, stored = getattr(row, f"{source}_percent_{end}"), match[f"abscise_percent_{end}"]
+                assert np.isnan(value) if pd.isna(stored) else value == pytest.approx(stored)
         # vision growths are SLOPE x the caliper ones: the same fruit fall below 50 % of the MFG
         assert row.vision_percent == pytest.approx(row.caliper_percent)
         assert row.difference_points == pytest.approx(0.0)
@@ -241,3 +245,15 @@ def test_empty_everything():
     assert size_distribution_figure(data).png is None
     assert cluster_table(data).empty and abscise_table(data.growth_summary).empty
     assert size_statistics(data).empty and cluster_day_means(data).empty
+
+
+def test_abscise_figure_draws_the_sampling_interval():
+    data = season()
+    assert data.growth_summary["abscise_percent_low"].isna().all()  # 6 fruit: too few for one
+    summary = data.growth_summary.copy()
+    summary["abscise_percent_low"] = (summary["abscise_percent"] - 10).clip(lower=0)
+    summary["abscise_percent_high"] = summary["abscise_percent"] + 15
+    with_interval = dataclasses.replace(data, growth_summary=summary)
+    plain, whiskers = abscise_figure(data), abscise_figure(with_interval)
+    assert plain.png is not None and whiskers.png is not None and plain.png != whiskers.png
+    assert "sampling interval" in whiskers.caption
