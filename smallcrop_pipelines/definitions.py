@@ -35,6 +35,7 @@ from smallcrop_pipelines.assets.stereo import (
 from smallcrop_pipelines.resources.association import ASSOCIATION_BACKENDS
 from smallcrop_pipelines.resources.cameras import ReplayStereoCamera
 from smallcrop_pipelines.resources.disparity import DISPARITY_BACKENDS
+from smallcrop_pipelines.resources.growth import GROWTH_BACKENDS
 from smallcrop_pipelines.resources.segmentation import SEGMENTATION_BACKENDS
 from smallcrop_pipelines.resources.stores import stores_for_out
 
@@ -45,6 +46,7 @@ DEFAULT_PRESET: dict[str, Any] = {
     "disparity": {"kind": "sgbm", "config": {}},
     "segmentation": {"kind": "classical", "config": {}},
     "association": {"kind": "gnn", "config": {}},
+    "growth": {"kind": "greene", "config": {}},
 }
 CAMERA_KINDS = {"replay": ReplayStereoCamera}
 
@@ -109,6 +111,12 @@ def _choose(
     return kinds[kind](**{**(entry.get("config") or {}), **extra})
 
 
+def growth_resource(env: str = "local", preset: dict[str, Any] | None = None) -> dg.ConfigurableResource:
+    """The growth model's settings of the named preset (``growth``; every job that computes the
+    growth tables takes them from here, so they all agree)."""
+    return _choose(load_preset(env) if preset is None else preset, "growth", GROWTH_BACKENDS)
+
+
 def build_resources(captures: str | Path, out: str | Path, env: str = "local") -> dict[str, Any]:
     """Resources for a capture root and output root, per the named preset."""
     preset = load_preset(env)
@@ -117,6 +125,7 @@ def build_resources(captures: str | Path, out: str | Path, env: str = "local") -
         "disparity": _choose(preset, "disparity", DISPARITY_BACKENDS),
         "segmentation": _choose(preset, "segmentation", SEGMENTATION_BACKENDS),
         "association": _choose(preset, "association", ASSOCIATION_BACKENDS),
+        "growth": growth_resource(env, preset),
         **stores_for_out(out),
     }
 

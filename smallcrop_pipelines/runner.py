@@ -440,7 +440,7 @@ def report_definitions(out: str | Path, *, env: str = "local") -> tuple[dg.Defin
     """
     from smallcrop_pipelines.assets.growth import GROWTH_ASSETS
     from smallcrop_pipelines.assets.report import REPORT_ASSETS, REPORT_JOB_ASSETS, REPORT_JOB_NAME
-    from smallcrop_pipelines.definitions import build_definitions
+    from smallcrop_pipelines.definitions import build_definitions, growth_resource
     from smallcrop_pipelines.resources.stores import stores_for_out
 
     out = Path(out).resolve()
@@ -449,7 +449,8 @@ def report_definitions(out: str | Path, *, env: str = "local") -> tuple[dg.Defin
     if any(getattr(job, "name", None) == REPORT_JOB_NAME for job in defs.jobs or ()):
         return defs, REPORT_JOB_NAME
     job = dg.define_asset_job(name=REPORT_JOB_NAME, selection=dg.AssetSelection.assets(*REPORT_JOB_ASSETS))
-    defs = dg.Definitions(assets=[*GROWTH_ASSETS, *REPORT_ASSETS], jobs=[job], resources=stores_for_out(out))
+    resources = {**stores_for_out(out), "growth": growth_resource(env)}
+    defs = dg.Definitions(assets=[*GROWTH_ASSETS, *REPORT_ASSETS], jobs=[job], resources=resources)
     return defs, REPORT_JOB_NAME
 
 

@@ -15,13 +15,14 @@ import dagster as dg
 import pandas as pd
 
 from smallcrop_pipelines.assets.metadata import markdown_table
+from smallcrop_pipelines.growth import SOURCES
 from smallcrop_pipelines.growth.calipers import read_caliper_csv
 from smallcrop_pipelines.growth.model import fruitlet_growth as growth_model
 from smallcrop_pipelines.growth.model import growth_summary as summary_model
+from smallcrop_pipelines.resources.growth import GrowthSettings
 from smallcrop_pipelines.resources.stores import TableStoreResource
 
 GROUP = "growth"
-SOURCES = ("vision", "caliper")
 
 
 class CaliperConfig(dg.Config):
@@ -105,28 +106,39 @@ def fruitlet_growth(context: dg.AssetExecutionContext, tables: TableStoreResourc
 
 @dg.asset(
     group_name=GROUP,
-    code_version="3",
+    code_version="4",
     deps=[fruitlet_growth],
     pool="duckdb_writer",
     kinds={"duckdb"},
 )
-def growth_summary(context: dg.AssetExecutionContext, tables: TableStoreResource) -> dg.MaterializeResult:
+def growth_summary(
+    context: dg.AssetExecutionContext, tables: TableStoreResource, growth: GrowthSettings
+) -> dg.MaterializeResult:
     """Per source and pair of days: fruitlets kept, missing, outliers, MFG and abscise percent;
     beside them the growth noise the source's own tracks imply and the abscise percent with that
     noise taken out (:mod:`~smallcrop_pipelines.growth.noise`; NULL with fewer than three days),
     and the abscise percent's 90 % sampling interval (``abscise_percent_low`` / ``_high``;
-    :func:`~smallcrop_pipelines.growth.model.abscise_interval`)."""
+    :func:`~smallcrop_pipelines.growth.model.abscise_interval`). A source whose season gives no
+    noise estimate takes the ``growth`` resource's configured one, if any
+    (:class:`~smallcrop_pipelines.resources.growth.GrowthSettings`)."""
     metadata: dict[str, object] = {}
+    fallback = growth.fallback_noise()
     for source in SOURCES:
-        growth = tables.read("fruitlet_growth", where={"source": source})
-        summary = summary_model(growth)
+        rows = tables.read("fruitlet_growth", where={"source": source})
+        summary = summary_model(rows, fallback)
         tables.replace_partition("growth_summary", summary, key={"source": source})
         if len(summary):
             metadata[f"summary_{source}"] = markdown_table(summary)
         noise = summary["growth_noise_mm"].dropna()
+        origin = summary["growth_noise_from"].dropna()
         context.log.info(
             f"{source}: {len(summary)} day pairs"
-            + (f"; growth noise {float(noise.iloc[0]):.3f} mm (std)" if len(noise) else "; no noise estimate")
+            + (
+                f"; growth noise {float(noise.iloc[0]):.3f} mm (std; {origin.iloc[0]})"
+                if len(noise)
+                else "; no noise estimate (fewer than three capture days, or too few tracks; "
+                "the growth resource can give one: docs/growth.md)"
+            )
         )
     return dg.MaterializeResult(metadata=metadata)
 

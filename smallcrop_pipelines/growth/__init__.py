@@ -38,6 +38,9 @@ from smallcrop_pipelines.growth.model import (
 
 #: The ``source`` value of growth rows made from computer-vision tracks (CONTRACTS.md §7).
 VISION_SOURCE = "vision"
+#: Every source of the growth tables, in the order the report shows them (vision first, as CVSP
+#: in the thesis).
+SOURCES: tuple[str, ...] = (VISION_SOURCE, CALIPER_SOURCE)
 
 __all__ = [
     "ABSCISE_FRACTION",
@@ -47,6 +50,7 @@ __all__ = [
     "MAX_DIAMETER_MM",
     "MEASUREMENT_COLUMNS",
     "MIN_GROWTHS_FOR_OUTLIERS",
+    "SOURCES",
     "SUMMARY_COLUMNS",
     "TOP_PERCENT",
     "VISION_SOURCE",

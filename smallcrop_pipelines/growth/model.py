@@ -48,7 +48,8 @@ table store.
 a growth's measurement noise estimated from the season's own tracks, and
 ``abscise_percent_corrected``, Greene's rule with that noise taken out
 (:mod:`~smallcrop_pipelines.growth.noise`; NULL where there is no estimate, e.g. a season of two
-capture days). ``abscise_percent`` itself is the rule on the measured growths, as the contract and
+capture days, unless a noise measured on another season is configured for the source: then
+``growth_noise_from`` says ``configured`` instead of ``season``). ``abscise_percent`` itself is the rule on the measured growths, as the contract and
 the thesis define it.
 
 And two more, ``abscise_percent_low`` and ``abscise_percent_high``: a 90 % interval for
@@ -71,7 +72,7 @@ from __future__ import annotations
 
 import datetime as dt
 import math
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 
 import numpy as np
 import pandas as pd
@@ -92,15 +93,20 @@ ABSCISE_FRACTION = 0.5
 #: registry in :mod:`smallcrop_pipelines.storage.schema`), then ``outlier``.
 GROWTH_COLUMNS: tuple[str, ...] = (*TABLES["fruitlet_growth"], "outlier")
 #: Columns of :func:`growth_summary`'s frame: the contract's, in its order, then the noise-corrected
-#: abscise percent and the noise it corrects for (:mod:`~smallcrop_pipelines.growth.noise`), then the
-#: sampling interval of the abscise percent (:func:`abscise_interval`).
+#: abscise percent and the noise it corrects for (:mod:`~smallcrop_pipelines.growth.noise`), the
+#: sampling interval of the abscise percent (:func:`abscise_interval`), and where the noise came from.
 SUMMARY_COLUMNS: tuple[str, ...] = (
     *TABLES["growth_summary"],
     "growth_noise_mm",
     "abscise_percent_corrected",
     "abscise_percent_low",
     "abscise_percent_high",
+    "growth_noise_from",
 )
+#: ``growth_noise_from``: the noise was estimated from the season's own tracks, or came from the
+#: configuration (a season that gives no estimate; :func:`growth_summary`'s ``fallback_noise``).
+NOISE_FROM_SEASON = "season"
+NOISE_FROM_CONFIGURED = "configured"
 #: The abscise percent's sampling interval (:func:`abscise_interval`): its coverage, the bootstrap
 #: resamples it is taken from, their random seed (fixed: a re-run gives the same interval), and the
 #: fewest growths a day pair needs for one.
@@ -297,7 +303,7 @@ def fruitlet_growth(measurements: pd.DataFrame, source: str) -> pd.DataFrame:
     )
 
 
-def growth_summary(growth: pd.DataFrame) -> pd.DataFrame:
+def growth_summary(growth: pd.DataFrame, fallback_noise: Mapping[str, float] | None = None) -> pd.DataFrame:
     """One row per (source, start_day, end_day) of ``growth`` (rows of ``growth_summary``).
 
     Recomputed from ``growth_mm`` with the same rules as :func:`fruitlet_growth` (module
@@ -308,6 +314,11 @@ def growth_summary(growth: pd.DataFrame) -> pd.DataFrame:
     Args:
         growth: columns ``source``, ``start_day``, ``end_day``, ``growth_mm`` (NULL: the fruitlet
             was not measured on ``end_day``); more columns are ignored.
+        fallback_noise: per source, the std of a growth's noise (mm) for a source whose rows give
+            no estimate of their own (e.g. two capture days): then its
+            ``abscise_percent_corrected`` uses it and ``growth_noise_from`` is
+            :data:`NOISE_FROM_CONFIGURED` (:data:`NOISE_FROM_SEASON` for the season's own
+            estimate, NULL for none). The season's own estimate always comes first.
 
     Returns:
         Columns :data:`SUMMARY_COLUMNS`, sorted by ``source``, ``start_day``, ``end_day``:
@@ -334,6 +345,13 @@ def growth_summary(growth: pd.DataFrame) -> pd.DataFrame:
     if np.isinf(g["growth_mm"].to_numpy(dtype=float)).any():
         raise ValueError("growth: column 'growth_mm' must be finite or NULL (got inf)")
     sigma = _growth_noise_by_source(growth, g)
+    noise_from = {source: NOISE_FROM_SEASON for source, value in sigma.items() if value is not None}
+    for source, value in (fallback_noise or {}).items():
+        if isinstance(value, bool) or not isinstance(value, int | float) or not 0.0 <= value < math.inf:
+            raise ValueError(f"fallback_noise[{source!r}] must be a finite number of mm >= 0 (got {value!r})")
+        if sigma.get(source) is None:
+            sigma[source] = float(value)
+            noise_from[source] = NOISE_FROM_CONFIGURED
     rows: dict[str, list] = {name: [] for name in SUMMARY_COLUMNS}
     for (source, start, end), sub in g.groupby(["source", "start_day", "end_day"], sort=True):
         values = sub["growth_mm"].to_numpy(dtype=float)
@@ -342,6 +360,7 @@ def growth_summary(growth: pd.DataFrame) -> pd.DataFrame:
         n_kept = int((~outlier).sum())
         noise = sigma.get(source)
         rows["growth_noise_mm"].append(noise)
+        rows["growth_noise_from"].append(noise_from.get(source))
         rows["abscise_percent_corrected"].append(
             corrected_abscise_percent(present[~outlier], noise, TOP_PERCENT, ABSCISE_FRACTION)
         )
@@ -370,6 +389,7 @@ def growth_summary(growth: pd.DataFrame) -> pd.DataFrame:
             "abscise_percent_corrected": _nullable_float(rows["abscise_percent_corrected"]),
             "abscise_percent_low": _nullable_float(rows["abscise_percent_low"]),
             "abscise_percent_high": _nullable_float(rows["abscise_percent_high"]),
+            "growth_noise_from": pd.Series(rows["growth_noise_from"], dtype=object),
         }
     )
 

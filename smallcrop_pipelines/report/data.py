@@ -28,8 +28,6 @@ REPORT_TABLES: tuple[str, ...] = (
     "fruitlet_growth",
     "growth_summary",
 )
-#: Growth sources, in the order the figures show them (vision first, as CVSP in the thesis).
-SOURCES: tuple[str, ...] = ("vision", "caliper")
 
 _DAY_COLUMNS = ("day", "start_day", "end_day")
 _FLOAT_COLUMNS = (

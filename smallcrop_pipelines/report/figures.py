@@ -29,8 +29,9 @@ from typing import TYPE_CHECKING
 import numpy as np
 import pandas as pd
 
+from smallcrop_pipelines.growth import SOURCES
 from smallcrop_pipelines.growth.model import ABSCISE_FRACTION, median_fastest_growth
-from smallcrop_pipelines.report.data import SOURCES, ReportData, kept_growths
+from smallcrop_pipelines.report.data import ReportData, kept_growths
 from smallcrop_pipelines.report.tables import abscise_table, cluster_day_means, day_pairs, line_fit
 
 if TYPE_CHECKING:

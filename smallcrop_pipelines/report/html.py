@@ -23,7 +23,8 @@ from pathlib import Path
 
 import pandas as pd
 
-from smallcrop_pipelines.report.data import REPORT_TABLES, SOURCES, ReportData
+from smallcrop_pipelines.growth import SOURCES
+from smallcrop_pipelines.report.data import REPORT_TABLES, ReportData
 from smallcrop_pipelines.report.figures import FILE_PREFIX, ReportFigure, all_figures
 from smallcrop_pipelines.report.tables import (
     abscise_table,

@@ -25,7 +25,8 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
-from smallcrop_pipelines.report.data import SOURCES, ReportData, kept_growths
+from smallcrop_pipelines.growth import SOURCES
+from smallcrop_pipelines.report.data import ReportData, kept_growths
 
 
 @dataclass(frozen=True)

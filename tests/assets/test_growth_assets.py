@@ -8,6 +8,7 @@ import pytest
 
 from smallcrop_pipelines.assets.growth import fruitlet_growth, growth_summary
 from smallcrop_pipelines.cli import main
+from smallcrop_pipelines.resources.growth import GrowthSettings
 from smallcrop_pipelines.resources.stores import stores_for_out
 from smallcrop_pipelines.runner import open_instance
 from smallcrop_pipelines.storage.tables import TableStore
@@ -89,7 +90,9 @@ def test_vision_growth_from_sizes_and_tracks(tmp_path):
         )
         tables.replace_partition("fruitlet_tracks", tracks, key={"day": day, "capture": capture})
     result = dg.materialize(
-        [fruitlet_growth, growth_summary], resources=stores_for_out(out), instance=open_instance(out)
+        [fruitlet_growth, growth_summary],
+        resources={**stores_for_out(out), "growth": GrowthSettings()},
+        instance=open_instance(out),
     )
     assert result.success
     growth = tables.read("fruitlet_growth", where={"source": "vision"}).sort_values("track_id")
@@ -100,3 +103,78 @@ def test_vision_growth_from_sizes_and_tracks(tmp_path):
     assert summary.loc[0, "mfg_mm"] == pytest.approx(1.0)
     assert summary.loc[0, "abscise_percent"] == pytest.approx(100 / 3)
     assert len(tables.read("growth_summary", where={"source": "caliper"})) == 0
+
+
+def two_day_calipers(path, n=30):
+    """30 fruit measured on two days: 25 growing 0.8–1.3 mm, 5 slow ones 0.1–0.3 mm."""
+    lines = ["day,tag_id,fruit,diameter_mm"]
+    for i in range(n):
+        growth = 0.1 + 0.05 * (i % 5) if i < 5 else 0.8 + 0.02 * i
+        lines += [f"{D1},7,f{i},5.0", f"{D2},7,f{i},{5.0 + growth:.2f}"]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def test_a_presets_growth_noise_fills_the_corrected_percent_of_a_two_day_season(
+    tmp_path, monkeypatch, capsys
+):
+    """The ``growth`` resource of a preset (``resources/<env>.yaml``) gives the caliper source a
+    noise; the ``calipers`` job and the ``report`` job (which recomputes the growth tables) both use
+    it, and an absurd one fails the run with the setting's name."""
+    from smallcrop_pipelines import definitions
+
+    presets = tmp_path / "presets"
+    presets.mkdir()
+    (presets / "twoday.yaml").write_text(
+        "growth:\n  kind: greene\n  config:\n    growth_noise_mm: {caliper: 0.15}\n"
+    )
+    (presets / "typo.yaml").write_text(
+        "growth:\n  kind: greene\n  config:\n    growth_noise_mm: {calipers: 0.15}\n"
+    )
+    monkeypatch.setattr(definitions, "PRESETS_DIR", presets)
+    csv = two_day_calipers(tmp_path / "calipers.csv")
+    out = tmp_path / "out"
+    assert main(["run", "calipers", "--csv", str(csv), "--out", str(out)]) == 0  # the local preset: none
+    tables = TableStore(out / "smallcrop.duckdb")
+    row = tables.read("growth_summary", where={"source": "caliper"}).iloc[0]
+    assert pd.isna(row["growth_noise_mm"]) and pd.isna(row["abscise_percent_corrected"])
+    assert row["abscise_percent"] == pytest.approx(100 * 5 / 30)
+
+    from smallcrop_pipelines.runner import run_calipers, run_report
+
+    assert run_calipers(csv, out, env="twoday").success
+    row = TableStore(out / "smallcrop.duckdb").read("growth_summary", where={"source": "caliper"}).iloc[0]
+    assert row["growth_noise_mm"] == pytest.approx(0.15) and row["growth_noise_from"] == "configured"
+    assert row["abscise_percent_corrected"] == pytest.approx(row["abscise_percent"], abs=0.01)  # well apart
+    assert run_report(out, env="twoday").success  # recomputes the growth tables with the same setting
+    again = TableStore(out / "smallcrop.duckdb").read("growth_summary", where={"source": "caliper"}).iloc[0]
+    assert again["abscise_percent_corrected"] == pytest.approx(row["abscise_percent_corrected"])
+    assert len(TableStore(out / "smallcrop.duckdb").read("growth_summary")) == 1  # replaced, not added
+
+    result = run_calipers(csv, out, env="typo")
+    assert not result.success
+    failure = next(e for e in result.all_events if e.is_step_failure)
+    assert "growth.config.growth_noise_mm.calipers" in str(failure.step_failure_data.error)
+    kept = TableStore(out / "smallcrop.duckdb").read("growth_summary", where={"source": "caliper"}).iloc[0]
+    assert kept["abscise_percent_corrected"] == pytest.approx(
+        row["abscise_percent_corrected"]
+    )  # nothing lost
+
+
+@pytest.mark.parametrize(
+    ("setting", "message"),
+    [
+        ({"vison": 0.2}, "unknown source 'vison'"),
+        ({"vision": -0.1}, "is not a growth noise"),
+        ({"vision": 5.0}, "is not a growth noise"),
+        ({"vision": float("nan")}, "finite number"),
+    ],
+)
+def test_growth_settings_refuse_what_is_no_growth_noise(setting, message):
+    with pytest.raises(ValueError, match=message) as caught:
+        GrowthSettings(growth_noise_mm=setting).fallback_noise()
+    assert "growth.config.growth_noise_mm." in str(caught.value)
+    assert GrowthSettings(growth_noise_mm={"vision": 0.2, "caliper": 0}).fallback_noise() == {
+        "vision": 0.2,
+        "caliper": 0.0,
+    }

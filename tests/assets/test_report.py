@@ -19,6 +19,7 @@ from smallcrop_pipelines.assets.report import (
     season_report,
 )
 from smallcrop_pipelines.cli import main
+from smallcrop_pipelines.resources.growth import GrowthSettings
 from smallcrop_pipelines.resources.stores import stores_for_out
 from smallcrop_pipelines.runner import open_instance, run_calipers
 from smallcrop_pipelines.sim.calipers import simulate_caliper_season
@@ -52,7 +53,7 @@ def test_season_report_asset_writes_the_page_and_metadata(season_out):
     out = season_out
     result = dg.materialize(
         [fruitlet_growth, growth_summary, season_report],
-        resources=stores_for_out(out),
+        resources={**stores_for_out(out), "growth": GrowthSettings()},
         instance=open_instance(out),
     )
     assert result.success
@@ -103,7 +104,7 @@ def test_report_job_and_schedule_load_in_definitions(tmp_path):
         assets=[*GROWTH_ASSETS, *REPORT_ASSETS],
         jobs=[job],
         schedules=[schedule],
-        resources=stores_for_out(tmp_path),
+        resources={**stores_for_out(tmp_path), "growth": GrowthSettings()},
     )
     dg.Definitions.validate_loadable(defs)
     loaded = defs.resolve_schedule_def("season_report_daily")

@@ -170,3 +170,37 @@ def test_exact_sizes_give_greenes_percent_as_the_corrected_one():
         greene_percent(growths), abs=100 / 30
     )
     assert corrected_abscise_percent(np.full(12, 0.8), 0.0, TOP_PERCENT, ABSCISE_FRACTION) == 0.0
+
+
+def test_a_configured_noise_stands_in_only_where_the_season_gives_none():
+    """``growth_summary(fallback_noise=...)``: a two-day season takes the configured noise (and
+    says so); a four-day season keeps its own estimate; another source's setting changes nothing."""
+    from smallcrop_pipelines.growth import fruitlet_growth, growth_summary
+    from smallcrop_pipelines.growth.model import NOISE_FROM_CONFIGURED, NOISE_FROM_SEASON
+
+    rng = np.random.default_rng(21)
+    two, _ = season(rng, 80, 0.14, days=DAYS[:2])
+    growth = fruitlet_growth(two, "vision")
+    plain = growth_summary(growth)
+    assert plain["growth_noise_from"].isna().all() and plain["abscise_percent_corrected"].isna().all()
+    configured = growth_summary(growth, {"vision": 0.2})
+    row = configured.iloc[0]
+    assert row["growth_noise_mm"] == 0.2 and row["growth_noise_from"] == NOISE_FROM_CONFIGURED
+    present = growth["growth_mm"].dropna().to_numpy(float)
+    outlier, _, _ = pair_statistics(present)
+    assert row["abscise_percent_corrected"] == pytest.approx(
+        corrected_abscise_percent(present[~outlier], 0.2, TOP_PERCENT, ABSCISE_FRACTION)
+    )
+    assert row["abscise_percent_corrected"] < row["abscise_percent"]  # noise took normal growers under
+    for column in ("abscise_percent", "mfg_mm", "abscise_percent_low", "abscise_percent_high"):
+        assert configured[column].equals(plain[column])  # nothing else moves
+    assert growth_summary(growth, {"caliper": 0.2})["growth_noise_from"].isna().all()
+
+    four = fruitlet_growth(season(rng, 80, 0.14)[0], "vision")
+    own = growth_summary(four)
+    with_setting = growth_summary(four, {"vision": 0.9})
+    assert (with_setting["growth_noise_from"] == NOISE_FROM_SEASON).all()
+    assert with_setting["growth_noise_mm"].equals(own["growth_noise_mm"])
+    for bad in (-0.1, float("nan"), float("inf"), "0.2", True):
+        with pytest.raises(ValueError, match="fallback_noise"):
+            growth_summary(growth, {"vision": bad})
