@@ -31,6 +31,7 @@ from smallcrop_pipelines.report.tables import (
     cluster_day_errors,
     cluster_day_means,
     cluster_table,
+    growth_noise_note,
     line_fit,
     size_statistics,
 )
@@ -311,6 +312,7 @@ def render_html(
                 table_id="abscise",
             )  # fmt: skip
         )
+        out.append(f"<p>{html.escape(growth_noise_note(data.growth_summary))}</p>")
 
     # --- per cluster
     out.append("<h2>Per cluster</h2>")

@@ -197,6 +197,27 @@ def abscise_table(summary: pd.DataFrame) -> pd.DataFrame:
     return table[list(ABSCISE_COLUMNS)]
 
 
+def growth_noise_note(summary: pd.DataFrame) -> str:
+    """One sentence on the growth noise behind each source's noise-corrected percentages: its
+    value (``growth_noise_mm``) and where it came from (``growth_noise_from``), or that it has none."""
+    origins = {"season": "the season's own tracks", "configured": "configured in the resource preset"}
+    parts = []
+    for source in SOURCES:
+        rows = summary[summary["source"] == source]
+        if not len(rows):
+            continue
+        noise = rows.get("growth_noise_mm", pd.Series(dtype=float)).dropna()
+        origin = rows.get("growth_noise_from", pd.Series(dtype=object)).dropna()
+        if not len(noise):
+            parts.append(
+                f"{source}: none (fewer than three capture days or too few tracks, and none configured)"
+            )
+        else:
+            where = origins.get(str(origin.iloc[0]) if len(origin) else "", "origin not recorded")
+            parts.append(f"{source} {float(noise.iloc[0]):.3f} mm ({where})")
+    return "Growth noise (std of a growth) behind the noise-corrected percentages: " + "; ".join(parts) + "."
+
+
 def _float(row: pd.Series | None, column: str) -> float:
     if row is None or column not in row.index or pd.isna(row[column]):
         return float("nan")

@@ -147,6 +147,9 @@ def test_a_presets_growth_noise_fills_the_corrected_percent_of_a_two_day_season(
     assert row["growth_noise_mm"] == pytest.approx(0.15) and row["growth_noise_from"] == "configured"
     assert row["abscise_percent_corrected"] == pytest.approx(row["abscise_percent"], abs=0.01)  # well apart
     assert run_report(out, env="twoday").success  # recomputes the growth tables with the same setting
+    assert "caliper 0.150 mm (configured in the resource preset)" in (out / "report.html").read_text(
+        encoding="utf-8"
+    )
     again = TableStore(out / "smallcrop.duckdb").read("growth_summary", where={"source": "caliper"}).iloc[0]
     assert again["abscise_percent_corrected"] == pytest.approx(row["abscise_percent_corrected"])
     assert len(TableStore(out / "smallcrop.duckdb").read("growth_summary")) == 1  # replaced, not added

@@ -147,3 +147,20 @@ def test_rewrite_is_atomic_and_drops_stale_figures(tmp_path, monkeypatch):
     # a report without growth drops the growth figures of the earlier one
     write_report(out, report_data(caliper_measurements=caliper_rows(READINGS)))
     assert sorted(p.name for p in out.iterdir()) == ["report.html", "report_sizes.png"]
+
+
+def test_the_page_says_where_each_growth_noise_came_from():
+    import dataclasses
+
+    data = season()
+    page = render_html(data)  # a small three-day season: too few tracks for an estimate
+    assert "vision: none (fewer than three capture days" in page and "caliper: none" in page
+    summary = data.growth_summary.copy()
+    vision = summary["source"] == "vision"
+    summary.loc[vision, "growth_noise_mm"] = 0.18
+    summary.loc[vision, "growth_noise_from"] = "configured"
+    summary.loc[~vision, "growth_noise_mm"] = 0.052
+    summary.loc[~vision, "growth_noise_from"] = "season"
+    page = render_html(dataclasses.replace(data, growth_summary=summary))
+    assert "vision 0.180 mm (configured in the resource preset)" in page
+    assert "caliper 0.052 mm (the season&#x27;s own tracks)" in page
