@@ -49,8 +49,8 @@ a growth's measurement noise estimated from the season's own tracks, and
 ``abscise_percent_corrected``, Greene's rule with that noise taken out
 (:mod:`~smallcrop_pipelines.growth.noise`; NULL where there is no estimate, e.g. a season of two
 capture days, unless a noise measured on another season is configured for the source: then
-``growth_noise_from`` says ``configured`` instead of ``season``). ``abscise_percent`` itself is the rule on the measured growths, as the contract and
-the thesis define it.
+``growth_noise_from`` says ``configured`` instead of ``season``). ``abscise_percent`` itself is
+the rule on the measured growths, as the contract and the thesis define it.
 
 And two more, ``abscise_percent_low`` and ``abscise_percent_high``: a 90 % interval for
 ``abscise_percent`` from the sampling of fruitlets alone (:func:`abscise_interval`; a bootstrap over
@@ -72,6 +72,7 @@ from __future__ import annotations
 
 import datetime as dt
 import math
+import numbers
 from collections.abc import Iterable, Mapping
 
 import numpy as np
@@ -347,7 +348,7 @@ def growth_summary(growth: pd.DataFrame, fallback_noise: Mapping[str, float] | N
     sigma = _growth_noise_by_source(growth, g)
     noise_from = {source: NOISE_FROM_SEASON for source, value in sigma.items() if value is not None}
     for source, value in (fallback_noise or {}).items():
-        if isinstance(value, bool) or not isinstance(value, int | float) or not 0.0 <= value < math.inf:
+        if isinstance(value, bool) or not isinstance(value, numbers.Real) or not 0.0 <= value < math.inf:
             raise ValueError(f"fallback_noise[{source!r}] must be a finite number of mm >= 0 (got {value!r})")
         if sigma.get(source) is None:
             sigma[source] = float(value)

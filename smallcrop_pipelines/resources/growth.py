@@ -23,6 +23,7 @@ schedule all compute the same summary.
 from __future__ import annotations
 
 import math
+import numbers
 
 import dagster as dg
 from pydantic import Field
@@ -57,7 +58,7 @@ class GrowthSettings(dg.ConfigurableResource):
             field = f"growth.config.growth_noise_mm.{source}"
             if source not in SOURCES:
                 raise ValueError(f"{field}: unknown source {source!r} (one of {', '.join(SOURCES)})")
-            if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+            if isinstance(value, bool) or not isinstance(value, numbers.Real) or not math.isfinite(value):
                 raise ValueError(f"{field}: must be a finite number of mm (got {value!r})")
             if not 0.0 <= float(value) <= MAX_GROWTH_NOISE_MM:
                 raise ValueError(
