@@ -16,11 +16,12 @@ from pathlib import Path
 from smallcrop_pipelines.errors import InputError
 
 NOT_YET = {
-    # command -> the issue that will implement it (said plainly instead of faking a result)
-    ("simulate", "sorghum"): "the sorghum panicle simulator (sorghum counting issue)",
-    ("run", "sorghum"): "sorghum seed counting; `smallcrop run stereo` runs the stereo stage",
-    ("run", "seed-scans"): "seed-scan counting (sorghum counting issue)",
-    ("run", "nbv"): "next-best-view planning (ch. 6 issue)",
+    # command -> the part of the thesis it needs, not built yet (said plainly instead of faking a
+    # result; no issue has been filed for these parts so far)
+    ("simulate", "sorghum"): "the sorghum panicle simulator (sorghum seed counting, thesis ch. 4)",
+    ("run", "sorghum"): "sorghum seed counting (thesis ch. 4); `smallcrop run stereo` runs the stereo stage",
+    ("run", "seed-scans"): "seed-scan counting (sorghum seed counting, thesis ch. 4)",
+    ("run", "nbv"): "next-best-view planning (thesis ch. 6)",
 }
 
 
@@ -457,7 +458,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     print(f"[demo] finished in {time.perf_counter() - start:.0f} s")
     print("[demo] pipelines run: stereo; fruitlets (cluster_tags, fruitlet_masks, fruitlet_sizes,")
     print("[demo]   fruitlet_tracks); growth model on vision and caliper data; the season report.")
-    print("[demo] not yet in the demo: sorghum counting, next-best-view (open issues).")
+    print("[demo] not built yet, so not in the demo: sorghum seed counting (ch. 4), next-best-view (ch. 6).")
     print(f"[demo] tables: {out / 'smallcrop.duckdb'}   arrays: {out / 'smallcrop.zarr'}")
     print(f"[demo] open the runs, logs and asset graph in the Dagster UI:  smallcrop ui --out {out}")
     return status

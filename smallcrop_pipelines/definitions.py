@@ -108,7 +108,10 @@ def _choose(
     kind = entry.get("kind")
     if kind not in kinds:
         raise ValueError(f"resource preset: {name}.kind must be one of {sorted(kinds)} (got {kind!r})")
-    return kinds[kind](**{**(entry.get("config") or {}), **extra})
+    try:
+        return kinds[kind](**{**(entry.get("config") or {}), **extra})
+    except (TypeError, ValueError) as err:  # pydantic's ValidationError is a ValueError
+        raise ValueError(f"resource preset: {name}.config ({kind}) is not valid: {err}") from err
 
 
 def growth_resource(env: str = "local", preset: dict[str, Any] | None = None) -> dg.ConfigurableResource:

@@ -131,6 +131,9 @@ def test_a_presets_growth_noise_fills_the_corrected_percent_of_a_two_day_season(
     (presets / "typo.yaml").write_text(
         "growth:\n  kind: greene\n  config:\n    growth_noise_mm: {calipers: 0.15}\n"
     )
+    (presets / "text.yaml").write_text(
+        "growth:\n  kind: greene\n  config:\n    growth_noise_mm: {vision: abc}\n"
+    )
     monkeypatch.setattr(definitions, "PRESETS_DIR", presets)
     csv = two_day_calipers(tmp_path / "calipers.csv")
     out = tmp_path / "out"
@@ -154,6 +157,10 @@ def test_a_presets_growth_noise_fills_the_corrected_percent_of_a_two_day_season(
     assert again["abscise_percent_corrected"] == pytest.approx(row["abscise_percent_corrected"])
     assert len(TableStore(out / "smallcrop.duckdb").read("growth_summary")) == 1  # replaced, not added
 
+    with pytest.raises(
+        ValueError, match=r"resource preset: growth.config \(greene\) is not valid(.|\n)*growth_noise_mm"
+    ):
+        run_calipers(csv, out, env="text")  # refused when the definitions are built, before any run
     result = run_calipers(csv, out, env="typo")
     assert not result.success
     failure = next(e for e in result.all_events if e.is_step_failure)
