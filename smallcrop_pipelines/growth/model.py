@@ -115,6 +115,8 @@ INTERVAL_LEVEL = 0.9
 BOOTSTRAP_RESAMPLES = 1000
 BOOTSTRAP_SEED = 0
 MIN_GROWTHS_FOR_INTERVAL = 10
+#: Growths per batch of bootstrap resamples (rows × growths; bounds the memory of one batch).
+RESAMPLE_BATCH = 1_000_000
 #: The columns :func:`fruitlet_growth` needs in its input (more are ignored).
 MEASUREMENT_COLUMNS: tuple[str, ...] = ("track_id", "tag_id", "day", "diameter_mm")
 
@@ -151,22 +153,14 @@ def outlier_mask(growths: Iterable[float]) -> np.ndarray:
     Returns:
         A boolean array, one entry per growth.
     """
-    g = np.asarray(list(growths) if not isinstance(growths, np.ndarray) else growths, dtype=float)
-    if len(g) < MIN_GROWTHS_FOR_OUTLIERS:
-        return np.zeros(len(g), dtype=bool)
-    std = float(np.std(g, ddof=0))
-    if std == 0.0 or not math.isfinite(std):
-        return np.zeros(len(g), dtype=bool)
-    return np.abs(g - float(np.mean(g))) / std > Z_THRESHOLD
+    return _outlier_rows(_as_growths(growths)[None, :])[0]
 
 
 def median_fastest_growth(kept: Iterable[float]) -> float | None:
     """The MFG: the median of the largest :func:`top_count` growths; ``None`` for no growths."""
-    g = np.sort(np.asarray(list(kept) if not isinstance(kept, np.ndarray) else kept, dtype=float))
-    k = top_count(len(g))
-    if k == 0:
-        return None
-    return float(np.median(g[len(g) - k :]))
+    g = np.sort(_as_growths(kept))
+    mfg = float(_mfg_rows(g[None, :], np.array([len(g)]))[0])
+    return None if math.isnan(mfg) else mfg
 
 
 def pair_statistics(growths: Iterable[float]) -> tuple[np.ndarray, float | None, np.ndarray]:
@@ -180,12 +174,51 @@ def pair_statistics(growths: Iterable[float]) -> tuple[np.ndarray, float | None,
         when none is kept); and per growth whether it is predicted to abscise (``False`` for
         outliers, which the caller reports as NULL).
     """
-    g = np.asarray(list(growths) if not isinstance(growths, np.ndarray) else growths, dtype=float)
-    outlier = outlier_mask(g)
-    mfg = median_fastest_growth(g[~outlier])
-    if mfg is None:
-        return outlier, None, np.zeros(len(g), dtype=bool)
-    return outlier, mfg, (~outlier) & (g < ABSCISE_FRACTION * mfg)
+    outlier, mfg, abscise = _rules(_as_growths(growths)[None, :])
+    return outlier[0], (None if math.isnan(mfg[0]) else float(mfg[0])), abscise[0]
+
+
+def _as_growths(values: Iterable[float]) -> np.ndarray:
+    return np.asarray(list(values) if not isinstance(values, np.ndarray) else values, dtype=float)
+
+
+# The rules on many sets of growths at once, one set per row (all of one length): the one
+# implementation behind the functions above and the bootstrap of :func:`abscise_interval`.
+
+
+def _outlier_rows(g: np.ndarray) -> np.ndarray:
+    """(B, n) growths -> (B, n) outlier mask (:func:`outlier_mask`, per row)."""
+    if g.shape[1] < MIN_GROWTHS_FOR_OUTLIERS:
+        return np.zeros(g.shape, dtype=bool)
+    std = np.std(g, axis=1, ddof=0, keepdims=True)
+    usable = (std != 0.0) & np.isfinite(std)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return usable & (np.abs(g - np.mean(g, axis=1, keepdims=True)) / std > Z_THRESHOLD)
+
+
+def _mfg_rows(ascending: np.ndarray, n_kept: np.ndarray) -> np.ndarray:
+    """(B, n) rows sorted ascending whose last ``n_kept[b]`` entries are the kept growths ->
+    (B,) MFG (:func:`median_fastest_growth`; NaN for a row without kept growths)."""
+    n = ascending.shape[1]
+    k = np.where(n_kept > 0, np.maximum(1, -(-TOP_PERCENT * n_kept // 100)), 0)  # top_count, per row
+    rows = np.arange(len(ascending))
+    lo = np.clip(n - k + (k - 1) // 2, 0, max(n - 1, 0))
+    hi = np.clip(n - k + k // 2, 0, max(n - 1, 0))
+    if n == 0:
+        return np.full(len(ascending), np.nan)
+    mfg = (ascending[rows, lo] + ascending[rows, hi]) / 2.0
+    return np.where(k > 0, mfg, np.nan)
+
+
+def _rules(g: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(B, n) growths -> ``(outlier (B, n), mfg (B,), abscise (B, n))``: :func:`pair_statistics`
+    per row (MFG NaN where no growth is kept)."""
+    outlier = _outlier_rows(g)
+    ascending = np.sort(np.where(outlier, -np.inf, g), axis=1)  # outliers first, then the kept ones
+    mfg = _mfg_rows(ascending, (~outlier).sum(axis=1))
+    with np.errstate(invalid="ignore"):
+        abscise = ~outlier & (g < ABSCISE_FRACTION * mfg[:, None])
+    return outlier, mfg, abscise
 
 
 def abscise_interval(
@@ -196,8 +229,8 @@ def abscise_interval(
 ) -> tuple[float, float] | None:
     """A ``level`` interval (percentile bootstrap) for the abscise percent of one day pair, from
     the sampling of fruitlets: ``resamples`` times, as many growths drawn with replacement from
-    ``growths``, each resample through :func:`pair_statistics` (outliers, MFG and the rule all
-    recomputed); the interval runs between the ``(1 ∓ level) / 2`` quantiles of the resamples'
+    ``growths``, each resample through the rules of :func:`pair_statistics` (outliers, MFG and
+    the 50 % line all recomputed; the resamples in batches, one implementation of the rules); the interval runs between the ``(1 ∓ level) / 2`` quantiles of the resamples'
     percentages. ``None`` with fewer than :data:`MIN_GROWTHS_FOR_INTERVAL` growths.
 
     Deterministic: the growths are sorted before resampling and the seed is fixed, so the same
@@ -219,10 +252,15 @@ def abscise_interval(
         return None
     rng = np.random.default_rng(seed)
     percents = np.empty(resamples)
-    for b in range(resamples):
-        outlier, mfg, abscise = pair_statistics(g[rng.integers(0, g.size, g.size)])
-        kept = int((~outlier).sum())
-        percents[b] = 100.0 * int(abscise.sum()) / kept if mfg is not None and kept else np.nan
+    rows = max(1, RESAMPLE_BATCH // g.size)  # resamples at a time (bounded memory)
+    for b0 in range(0, resamples, rows):
+        draws = g[rng.integers(0, g.size, (min(rows, resamples - b0), g.size))]
+        outlier, mfg, abscise = _rules(draws)
+        kept = (~outlier).sum(axis=1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            percents[b0 : b0 + len(draws)] = np.where(
+                np.isfinite(mfg) & (kept > 0), 100.0 * abscise.sum(axis=1) / kept, np.nan
+            )
     low, high = np.nanquantile(percents, [(1.0 - level) / 2.0, (1.0 + level) / 2.0])
     return float(low), float(high)
 
