@@ -115,12 +115,11 @@ def two_day_calipers(path, n=30):
     return path
 
 
-def test_a_presets_growth_noise_fills_the_corrected_percent_of_a_two_day_season(
-    tmp_path, monkeypatch, capsys
-):
+def test_a_presets_growth_noise_fills_the_corrected_percent_of_a_two_day_season(tmp_path, monkeypatch):
     """The ``growth`` resource of a preset (``resources/<env>.yaml``) gives the caliper source a
     noise; the ``calipers`` job and the ``report`` job (which recomputes the growth tables) both use
-    it, and an absurd one fails the run with the setting's name."""
+    it; a setting that is no noise fails the run with its name and loses nothing stored, and one
+    that is not a number is refused before any run."""
     from smallcrop_pipelines import definitions
 
     presets = tmp_path / "presets"

@@ -39,7 +39,7 @@ def test_interval_covers_the_blocks_percent_about_as_often_as_it_says():
     # 90 % nominal; 100 trials: binomial std 3 points; the bootstrap of a quantile-based rule runs
     # a little under or over
     assert 0.8 <= hits / trials <= 0.98
-    # as wide as sampling 80 fruitlets makes it: the binomial 90 % interval alone is ±7.4 points
+    # as wide as sampling 80 fruitlets makes it: the binomial 90 % interval alone is ±7.7 points (p 23 %)
     assert 12.0 < float(np.mean(widths)) < 30.0
 
 
