@@ -70,6 +70,7 @@ from smallcrop_pipelines.evaluation.fruitlets import (  # noqa: E402
     _joined,
     abscise_budget,
     detection_metrics,
+    in_interval,
     load_truth,
     match_detections,
     size_errors,
@@ -382,8 +383,8 @@ def print_growth(
         )
     low, high = table[f"{steps[3]}_low"], table[f"{steps[3]}_high"]
     has = low.notna() & high.notna()
-    inside = (table["truth_ap"] >= low) & (table["truth_ap"] <= high)
-    same = (table[f"{steps[2]}_ap"] >= low) & (table[f"{steps[2]}_ap"] <= high)
+    inside = in_interval(table["truth_ap"], low, high).fillna(False).astype(bool)
+    same = in_interval(table[f"{steps[2]}_ap"], low, high).fillna(False).astype(bool)
     gap = (pd.to_datetime(table["end_day"]) - pd.to_datetime(table["start_day"])).dt.days
     print(
         f"[{name}] the sized fruit's 90 % sampling interval (growth_summary.abscise_percent_low/high) "

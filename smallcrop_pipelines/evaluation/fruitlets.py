@@ -494,6 +494,12 @@ def abscise_budget(
     return out.sort_values(["start_day", "end_day"]).reset_index(drop=True)
 
 
+def in_interval(values: pd.Series, low: pd.Series, high: pd.Series) -> pd.Series:
+    """Per row whether ``low <= value <= high`` (nullable boolean; NA where any of them is)."""
+    inside = pd.Series((values >= low) & (values <= high), dtype="boolean")
+    return inside.mask(values.isna() | low.isna() | high.isna())
+
+
 def growth_comparison(truth_summary: pd.DataFrame, vision_summary: pd.DataFrame) -> pd.DataFrame:
     """Per day pair: kept fruit, MFG and abscise percent of the truth and of vision, side by side,
     vision's noise-corrected abscise percent (``abscise_percent_corrected_vision``) and its sampling
@@ -523,12 +529,8 @@ def growth_comparison(truth_summary: pd.DataFrame, vision_summary: pd.DataFrame)
     out["abscise_corrected_diff_points"] = (
         out["abscise_percent_corrected_vision"] - out["abscise_percent_truth"]
     )
-    low, high, truth = (
-        out[c] for c in ("abscise_percent_low_vision", "abscise_percent_high_vision", "abscise_percent_truth")
-    )
-    inside = (truth >= low) & (truth <= high)
-    out["truth_in_interval"] = pd.Series(inside, dtype="boolean").mask(
-        low.isna() | high.isna() | truth.isna()
+    out["truth_in_interval"] = in_interval(
+        out["abscise_percent_truth"], out["abscise_percent_low_vision"], out["abscise_percent_high_vision"]
     )
     return out.sort_values(["start_day", "end_day"]).reset_index(drop=True)
 

@@ -200,12 +200,12 @@ def _mfg_rows(ascending: np.ndarray, n_kept: np.ndarray) -> np.ndarray:
     """(B, n) rows sorted ascending whose last ``n_kept[b]`` entries are the kept growths ->
     (B,) MFG (:func:`median_fastest_growth`; NaN for a row without kept growths)."""
     n = ascending.shape[1]
-    k = np.where(n_kept > 0, np.maximum(1, -(-TOP_PERCENT * n_kept // 100)), 0)  # top_count, per row
-    rows = np.arange(len(ascending))
-    lo = np.clip(n - k + (k - 1) // 2, 0, max(n - 1, 0))
-    hi = np.clip(n - k + k // 2, 0, max(n - 1, 0))
     if n == 0:
         return np.full(len(ascending), np.nan)
+    k = np.where(n_kept > 0, np.maximum(1, -(-TOP_PERCENT * n_kept // 100)), 0)  # top_count, per row
+    rows = np.arange(len(ascending))
+    lo = np.clip(n - k + (k - 1) // 2, 0, n - 1)  # the middle one or two of the last k
+    hi = np.clip(n - k + k // 2, 0, n - 1)
     mfg = (ascending[rows, lo] + ascending[rows, hi]) / 2.0
     return np.where(k > 0, mfg, np.nan)
 
