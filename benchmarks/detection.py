@@ -2,11 +2,13 @@
 
 Run ``.venv/bin/python benchmarks/detection.py [--seeds 101,202] [--clusters 6] [--days 2]
 [--compare] [--limit N] [--explain] [--growth] [--min-outline-seen F] [--diameter-fit FIT]
-[--encoding E] [--left-only]``. Per seed it
+[--encoding E] [--left-only] [--width W --height H --fx F --baseline-m B]``. Per seed it
 
 1. simulates a small season (:func:`smallcrop_pipelines.sim.season.simulate_fruitlet_season`,
    1440×1080, one capture per cluster per day; ``--days 2`` gives the thesis' days 1 and 8;
-   ``--encoding srgb``: the same scenes stored as a camera's sRGB images) and
+   ``--encoding srgb``: the same scenes stored as a camera's sRGB images; ``--width``,
+   ``--height``, ``--fx``, ``--baseline-m``: another camera — the pipeline must hold its accuracy
+   on any rig, nothing in it is tuned to the default's pixels) and
    caches the captures, their SGBM disparities and cluster tags under ``/tmp/det_cache/`` (so a
    second run only segments);
 2. per capture runs the in-process chain of the fruitlet pipeline: the left image
@@ -99,10 +101,17 @@ def _days(n: int) -> list[str]:
 
 
 def prepare(
-    seed: int, clusters: int, n_days: int, encoding: str | float = "linear"
+    seed: int,
+    clusters: int,
+    n_days: int,
+    encoding: str | float = "linear",
+    camera: dict | None = None,
+    downscale: int | None = None,
 ) -> tuple[Path, list[dict]]:
     """Simulate (once) and return the cache folder and its per-capture records (``encoding``: the
-    images', ``simulate_fruitlet_season``'s; the same scenes for every encoding)."""
+    images', ``simulate_fruitlet_season``'s; the same scenes for every encoding; ``camera``:
+    ``width``, ``height``, ``fx``, ``baseline_m`` for another camera than the default;
+    ``downscale``: SGBM's, default the resource's)."""
     from smallcrop_pipelines.assets.stereo import StereoConfig
     from smallcrop_pipelines.fruitlets.tags import cluster_tag, detect_tags
     from smallcrop_pipelines.resources.cameras import ReplayStereoCamera
@@ -114,6 +123,11 @@ def prepare(
     folder = CACHE / f"s{seed}_c{clusters}_d{n_days}_w{distance:g}_t{tolerance:g}"
     if encoding != "linear":
         folder = folder.with_name(f"{folder.name}_e{encoding}")
+    camera = {k: v for k, v in (camera or {}).items() if v is not None}
+    if camera:
+        folder = folder.with_name(folder.name + "".join(f"_{k}{v:g}" for k, v in sorted(camera.items())))
+    if downscale is not None:
+        folder = folder.with_name(f"{folder.name}_ds{downscale}")
     done = folder / "done"
     if not done.exists():
         folder.mkdir(parents=True, exist_ok=True)
@@ -125,11 +139,12 @@ def prepare(
             days=_days(n_days),
             seed=seed,
             encoding=encoding,
+            **camera,
         )
-        camera = ReplayStereoCamera(root=str(folder / "captures"))
-        sgbm = SgbmDisparity()
-        for ref in camera.captures():
-            frame = camera.read(ref.relpath)
+        replay = ReplayStereoCamera(root=str(folder / "captures"))
+        sgbm = SgbmDisparity() if downscale is None else SgbmDisparity(downscale=downscale)
+        for ref in replay.captures():
+            frame = replay.read(ref.relpath)
             disp = sgbm.compute(
                 frame.left, frame.right, frame.rig, working_distance_m=distance, depth_tolerance=tolerance
             )
@@ -146,14 +161,14 @@ def prepare(
             )
         done.write_text("ok")
         print(f"[seed {seed}] simulated + disparities in {time.perf_counter() - t0:.0f} s", flush=True)
-    camera = ReplayStereoCamera(root=str(folder / "captures"))
+    replay = ReplayStereoCamera(root=str(folder / "captures"))
     records = []
     for npz in sorted(folder.glob("*.npz")):
         relpath = npz.stem.replace("__", "/")
         z = np.load(npz)
         c = z["corners"]
         tid, ham, margin = z["tag"]
-        frame = camera.read(relpath)
+        frame = replay.read(relpath)
         parts = relpath.split("/")
         records.append(
             {
@@ -491,6 +506,16 @@ def main(argv: list[str] | None = None) -> int:
         default="linear",
         help="the simulated images' encoding (simulate_fruitlet_season's: linear, srgb or a gamma)",
     )
+    for name, kind, what in (
+        ("--width", int, "image width, px"),
+        ("--height", int, "image height, px"),
+        ("--fx", float, "focal length, px"),
+        ("--baseline-m", float, "stereo baseline, m"),
+    ):
+        ap.add_argument(
+            name, type=kind, default=None, help=f"the simulated camera's {what} (default: the simulator's)"
+        )
+    ap.add_argument("--downscale", type=int, default=None, help="SGBM's downscale (default: the resource's)")
     ap.add_argument(
         "--growth", action="store_true", help="the abscise percent with perfect association and class"
     )
@@ -522,7 +547,13 @@ def main(argv: list[str] | None = None) -> int:
     baseline = None
     print(HEADER)
     for seed in seeds:
-        folder, records = prepare(seed, args.clusters, args.days, encoding)
+        sim_camera = {
+            "width": args.width,
+            "height": args.height,
+            "fx": args.fx,
+            "baseline_m": args.baseline_m,
+        }
+        folder, records = prepare(seed, args.clusters, args.days, encoding, sim_camera, args.downscale)
         records = records[: args.limit] if args.limit else records
         truth, _ = load_truth(folder / "truth")
         keep = {(r["day"], r["capture"]) for r in records}

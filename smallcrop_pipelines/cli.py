@@ -64,6 +64,15 @@ def _parser() -> argparse.ArgumentParser:
                 help="how the images are stored: linear (default, the renderer's values), srgb, "
                 "or a gamma in [1, 3] (rig.yaml's encoding; the same scenes otherwise)",
             )
+            p.add_argument("--width", type=int, default=1440, help="image width, px (default 1440)")
+            p.add_argument("--height", type=int, default=1080, help="image height, px (default 1080)")
+            p.add_argument(
+                "--fx",
+                type=float,
+                default=None,
+                help="focal length, px (default: 1750 at 1440 px wide, scaled with --width)",
+            )
+            p.add_argument("--baseline-m", type=float, default=0.06, help="stereo baseline, m (default 0.06)")
         else:
             p.add_argument("--frames", type=int, default=None)
     scene = sim_sub.add_parser("scene", help="a random plant scene (scene.yaml + meshes)")
@@ -357,6 +366,7 @@ def _season_days(text: str | None, command: str) -> list:
 
 def cmd_simulate_fruitlets(args: argparse.Namespace) -> int:
     from smallcrop_pipelines.capture.rig import normalise_encoding
+    from smallcrop_pipelines.sim.generate import default_camera
     from smallcrop_pipelines.sim.season import simulate_fruitlet_season
 
     days = _season_days(args.days, "simulate fruitlets")
@@ -367,8 +377,22 @@ def cmd_simulate_fruitlets(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"smallcrop: simulate fruitlets: --encoding {exc}", file=sys.stderr)
         return 2
+    try:
+        default_camera(args.width, args.height, fx=args.fx, baseline_m=args.baseline_m)
+    except ValueError as exc:
+        print(f"smallcrop: simulate fruitlets: {exc}", file=sys.stderr)
+        return 2
     written = simulate_fruitlet_season(
-        args.out, args.truth, n_clusters=clusters, days=days, seed=args.seed, encoding=encoding
+        args.out,
+        args.truth,
+        n_clusters=clusters,
+        days=days,
+        seed=args.seed,
+        encoding=encoding,
+        width=args.width,
+        height=args.height,
+        fx=args.fx,
+        baseline_m=args.baseline_m,
     )
     print(
         f"wrote {len(written)} capture(s) of {clusters} cluster(s) over {len(days)} day(s) under {args.out} "

@@ -157,6 +157,10 @@ def test_simulate_fruitlets_writes_the_contract_layout(tmp_path, capsys):
     assert "--days must be YYYY-MM-DD" in capsys.readouterr().err
     assert main([*argv, "--encoding", "log"]) == 2
     assert "--encoding must be one of srgb, linear" in capsys.readouterr().err
+    assert main([*argv, "--baseline-m", "2"]) == 2
+    assert "camera baseline_m must be 0.005..0.5 m (got 2.0)" in capsys.readouterr().err
+    assert main([*argv, "--width", "640", "--fx", "20"]) == 2
+    assert "camera fx must be 80..12800 px for 640 px wide (got 20.0)" in capsys.readouterr().err
 
 
 def test_a_batch_that_failed_as_a_whole_while_every_capture_succeeded_is_reported(tmp_path, capsys):

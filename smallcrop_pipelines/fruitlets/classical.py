@@ -3,6 +3,12 @@
 No learning, so it works on any image whose fruitlets are roundish and lit (the project's
 simulator, flash captures). Steps, with every scale derived from the rig and the disparity:
 
+0. **Working scale.** The few settings in pixels (the features' blur, the step windows on the
+   rays, the stray tolerance) hold for fruit imaged at ``min_px_per_mm`` or finer — the
+   thesis camera's 5–9 px per mm at 0.2–0.35 m. A rig that images the cluster coarser (a smaller
+   sensor, a wider lens, a farther camera) is segmented on its images upsampled by the smallest
+   integer that reaches it (:func:`working_upsample`), and the detections are mapped back.
+
 1. **Scales.** The fruit's depth range is taken from the disparities around the tag (the tag
    hangs beside the cluster); diameters ``min_diameter_mm``..``max_diameter_mm`` at those depths
    give the blob radii ``r`` (px) to search.
@@ -71,7 +77,7 @@ ellipse on the unoccluded part only (:attr:`ClassicalFruit.fit_points`).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import lru_cache, partial
 
 import cv2
@@ -200,6 +206,15 @@ class ClassicalParams:
     max_cluster_size_ratio: float = 2.0
     #: Fruit centres closer than this (metres) belong to one cluster (single linkage).
     cluster_link_m: float = 0.025
+    #: The coarsest imaging (px per mm at the tag's depth) segmented at its own scale; coarser
+    #: captures are segmented upsampled by the smallest integer that reaches it
+    #: (:func:`working_upsample`; 0: never upsample). The px settings here (the features' blur,
+    #: the rays' step windows, ``stray_px``) were set and measured on the thesis camera (fx 1750
+    #: px) at 0.2–0.35 m, 5–8.75 px/mm; 4.5 leaves its captures up to 0.39 m as they are.
+    #: Development season 1101 (10 clusters × 4 days) rendered at 1440×1080 / 960×720 / 720×540
+    #: (6.6 / 4.4 / 3.3 px/mm at 0.265 m): precision 71 / 58 / 41 % at their own scale; the
+    #: 720×540 one upsampled ×2: 72 % (BENCHMARKS.md).
+    min_px_per_mm: float = 4.5
 
 
 @dataclass(frozen=True, eq=False)
@@ -784,6 +799,89 @@ def _why(explain: list, stage: str, x: float, y: float, r: float, **values: floa
     explain.append({"stage": stage, "x": float(x), "y": float(y), "r": float(r), **values})
 
 
+#: Upsampling stops here (16× the pixels); coarser captures are segmented at 4×.
+MAX_UPSAMPLE = 4
+
+
+def _cluster_depth_m(tag: TagDetection, disparity: np.ndarray, rig: StereoRig) -> float:
+    """The tag's depth (m): from its disparity, else from its side in px as a ~3 cm tag."""
+    d_tag = tag_disparity(tag, disparity)
+    if math.isfinite(d_tag):
+        return rig.depth_m(d_tag)
+    return rig.fx * 0.03 / max(tag.side_px, 1.0)  # a ~3 cm tag, as a last resort
+
+
+def working_upsample(
+    rig: StereoRig, depth_m: float, min_px_per_mm: float = ClassicalParams.min_px_per_mm
+) -> int:
+    """The integer factor (1 .. :data:`MAX_UPSAMPLE`) that images a fruit at ``depth_m`` with at
+    least ``min_px_per_mm`` px per mm on ``rig`` (1: the capture is fine enough as it is)."""
+    px_per_mm = rig.fx / (max(depth_m, 1e-3) * 1000.0)
+    return int(min(MAX_UPSAMPLE, max(1, math.ceil(min_px_per_mm / px_per_mm - 1e-6))))
+
+
+def _up(x, k: int):
+    """Pixel coordinates (centres at integers) of an image upsampled ``k`` times (``cv2.resize``)."""
+    return (np.asarray(x, dtype=np.float64) + 0.5) * k - 0.5
+
+
+def _down(x, k: int):
+    return (np.asarray(x, dtype=np.float64) + 0.5) / k - 0.5
+
+
+def _upsampled(image, disparity, rig: StereoRig, tag: TagDetection, k: int):
+    h, w = disparity.shape
+    size = (w * k, h * k)
+    image = cv2.resize(image, size, interpolation=cv2.INTER_LINEAR)
+    disparity = cv2.resize(disparity, size, interpolation=cv2.INTER_NEAREST) * np.float32(k)
+    rig = replace(
+        rig,
+        width=w * k,
+        height=h * k,
+        fx=rig.fx * k,
+        fy=rig.fy * k,
+        cx=float(_up(rig.cx, k)),
+        cy=float(_up(rig.cy, k)),
+        cx_right=float(_up(rig.cx_right, k)),
+    )
+    tag = replace(tag, corners_px=_up(tag.corners_px, k), center_px=_up(tag.center_px, k))
+    return image, disparity, rig, tag
+
+
+def _downsampled(f: ClassicalFruit, k: int) -> ClassicalFruit | None:
+    """``f`` (found on an image upsampled ``k`` times) in the original image's pixels: its mask
+    is the original pixels more than half covered (so masks that did not overlap still do not)."""
+    det = f.detection
+    x0, y0 = det.origin
+    ox, oy = x0 // k, y0 // k
+    h, w = det.mask.shape
+    px, py = x0 - ox * k, y0 - oy * k
+    H, W = -(-(h + py) // k) * k, -(-(w + px) // k) * k
+    padded = np.zeros((H, W), dtype=np.float32)
+    padded[py : py + h, px : px + w] = det.mask
+    cover = padded.reshape(H // k, k, W // k, k).mean(axis=(1, 3))
+    mask = cover > 0.5
+    if not mask.any():
+        return None
+    ys, xs = np.nonzero(mask)
+    crop = np.ascontiguousarray(mask[ys.min() : ys.max() + 1, xs.min() : xs.max() + 1])
+    fit = None if det.fit_points is None else _down(det.fit_points, k)
+    small = FruitletDetection(
+        crop, (int(ox + xs.min()), int(oy + ys.min())), det.score, det.in_cluster, fit, det.outline_seen
+    )
+    (ecx, ecy), (ea, eb), angle = f.ellipse
+    return ClassicalFruit(
+        small,
+        _down(f.centre_px, k),
+        _down(f.boundary_px, k),
+        f.occluded,
+        ((float(_down(ecx, k)), float(_down(ecy, k))), (ea / k, eb / k), angle),
+        f.disparity_px / k,
+        f.bump_px / k,
+        f.bump_expected_px / k,
+    )
+
+
 def segment_fruitlets(
     image: np.ndarray,
     disparity: np.ndarray,
@@ -804,22 +902,51 @@ def segment_fruitlets(
             "y", "r", ...}``: the :data:`EXPLAIN_STAGES` entry at which it was dropped (or "kept"),
             its centre and radius (px) and the values checked at that stage. For answering "why
             was this fruit not found?" (``benchmarks/detection.py --explain``); the detections
-            are the same with or without it.
+            are the same with or without it. On a capture segmented upsampled (step 0 of the
+            module docstring) the centre and radius are the original image's, the other values in
+            px the upsampled one's.
 
     Returns:
         Fruits best score first; their masks do not overlap.
     """
+    disparity = np.ascontiguousarray(disparity, dtype=np.float32)
+    p = params or ClassicalParams()
+    k = working_upsample(rig, _cluster_depth_m(tag, disparity, rig), p.min_px_per_mm)
+    if k == 1:
+        return _segment(image, disparity, rig, tag, p, explain)
+    record = None if explain is None else []
+    # the disparity's noise and spread are the matcher's, at the capture's own scale: its margins
+    # in px grow with the image
+    p_up = replace(
+        p,
+        occluder_margin_px=p.occluder_margin_px * k,
+        bump_noise_px=p.bump_noise_px * k,
+        depth_edge_px=p.depth_edge_px * k,
+        stray_px=p.stray_px * k,
+    )
+    found = _segment(*_upsampled(image, disparity, rig, tag, k), p_up, record)
+    if explain is not None:
+        for e in record:
+            explain.append({**e, "x": float(_down(e["x"], k)), "y": float(_down(e["y"], k)), "r": e["r"] / k})
+    return [g for g in (_downsampled(f, k) for f in found) if g is not None]
+
+
+def _segment(
+    image: np.ndarray,
+    disparity: np.ndarray,
+    rig: StereoRig,
+    tag: TagDetection,
+    params: ClassicalParams | None = None,
+    explain: list | None = None,
+) -> list[ClassicalFruit]:
+    """:func:`segment_fruitlets` at the capture's own scale."""
     p = params or ClassicalParams()
     h, w = disparity.shape
     disparity = np.ascontiguousarray(disparity, dtype=np.float32)
     grey = _luminance(image)
     features = _shading_invariant(image, disparity)
     tmask = tag_mask(tag, (h, w), margin=0.3)
-    d_tag = tag_disparity(tag, disparity)
-    if math.isfinite(d_tag):
-        z_tag = rig.depth_m(d_tag)
-    else:
-        z_tag = rig.fx * 0.03 / max(tag.side_px, 1.0)  # a ~3 cm tag, as a last resort
+    z_tag = _cluster_depth_m(tag, disparity, rig)
     z_near, z_far = max(0.05, z_tag - p.depth_band_m), z_tag + p.depth_band_m
     r_min = 0.5 * p.min_diameter_mm / 1000 * rig.fx / z_far
     r_max = 0.5 * p.max_diameter_mm / 1000 * rig.fx / z_near

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import csv
 import datetime as dt
+import math
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -70,13 +71,28 @@ _UP = np.array([0.0, 0.0, 1.0])
 _SPREAD = (0.8, 1.15)
 
 
-def default_camera(width: int = 1440, height: int = 1080) -> CameraSpec:
+#: The default camera's focal length at 1440 px wide, and its baseline.
+DEFAULT_FX_PX, DEFAULT_BASELINE_M = 1750.0, 0.06
+
+
+def default_camera(
+    width: int = 1440, height: int = 1080, *, fx: float | None = None, baseline_m: float = DEFAULT_BASELINE_M
+) -> CameraSpec:
     """The thesis-like flash stereo camera: 1440×1080 at fx = 1750 px, 6 cm baseline.
 
-    Other sizes keep the field of view (``fx`` scales with ``width``).
+    Other sizes keep the field of view (``fx`` scales with ``width``) unless ``fx`` is given (px,
+    another lens); ``baseline_m`` another rig. Both are checked: a camera the renderer and the
+    pipeline cannot use (``fx`` under ``width / 8`` — a field of view over 150° — or above ``20
+    width``; a baseline outside 5 mm .. 0.5 m) is refused naming the setting.
     """
-    fx = 1750.0 * width / 1440.0
-    return CameraSpec(width, height, fx, fx, width / 2.0, height / 2.0, 0.06, 0.001)
+    if width < 16 or height < 16:
+        raise ValueError(f"camera width and height must be >= 16 px (got {width}x{height})")
+    fx = DEFAULT_FX_PX * width / 1440.0 if fx is None else float(fx)
+    if not (math.isfinite(fx) and width / 8 <= fx <= 20 * width):
+        raise ValueError(f"camera fx must be {width / 8:g}..{20 * width:g} px for {width} px wide (got {fx})")
+    if not (math.isfinite(baseline_m) and 0.005 <= baseline_m <= 0.5):
+        raise ValueError(f"camera baseline_m must be 0.005..0.5 m (got {baseline_m})")
+    return CameraSpec(width, height, fx, fx, width / 2.0, height / 2.0, float(baseline_m), 0.001)
 
 
 # --------------------------------------------------------------------------- helpers

@@ -60,6 +60,7 @@ from smallcrop_pipelines.capture.frames import write_image
 from smallcrop_pipelines.capture.rig import encoded_rgb, normalise_encoding, save_rig
 from smallcrop_pipelines.sim.apriltag import N_IDS
 from smallcrop_pipelines.sim.generate import (
+    DEFAULT_BASELINE_M,
     _Builder,
     _cone_direction,
     _leaf,
@@ -579,10 +580,12 @@ def iter_fruitlet_season(
     width: int = 1440,
     height: int = 1080,
     levels: SeasonLevels = DEFAULT_LEVELS,
+    fx: float | None = None,
+    baseline_m: float = DEFAULT_BASELINE_M,
 ) -> Iterator[SeasonCapture]:
     """The captures :func:`simulate_fruitlet_season` writes (same arguments and seed -> same
     captures), with their scenes and rendered views (masks, labels) for tests and evaluation."""
-    camera = default_camera(width, height)
+    camera = default_camera(width, height, fx=fx, baseline_m=baseline_m)
     day_list, plants, _ = _plants(n_clusters, days, seed, camera, levels)
     yield from _captures(plants, day_list, seed, levels)
 
@@ -598,6 +601,8 @@ def simulate_fruitlet_season(
     height: int = 1080,
     levels: SeasonLevels = DEFAULT_LEVELS,
     encoding: str | float = "linear",
+    fx: float | None = None,
+    baseline_m: float = DEFAULT_BASELINE_M,
 ) -> list[Path]:
     """Write a simulated fruitlet season (see the module docstring) and its truth.
 
@@ -607,7 +612,11 @@ def simulate_fruitlet_season(
         n_clusters: clusters (1..587), each with its own tag id; one capture per cluster per day.
         days: capture days (dates or ``YYYY-MM-DD``; sorted, duplicates dropped); the first is day 1.
         seed: same seed -> byte-identical files.
-        width, height: image size in px (``fx`` scales with ``width``).
+        width, height: image size in px (``fx`` scales with ``width`` unless given).
+        fx, baseline_m: another lens (focal length, px) and rig (m) than the default camera's
+            (:func:`~smallcrop_pipelines.sim.generate.default_camera`); the plants are drawn
+            the same way, the hand-held camera steps back where a narrower lens needs it to keep
+            the tag in view (within 0.2–0.35 m).
         levels: wind, falls and occlusion (:class:`SeasonLevels`; default: the simulator's).
         encoding: how the images are stored (``rig.yaml``'s ``encoding``): ``"linear"`` (the
             renderer's values, proportional to the light), or ``"srgb"`` / a γ, the renderer's
@@ -622,7 +631,7 @@ def simulate_fruitlet_season(
     if r == t or t.is_relative_to(r) or r.is_relative_to(t):
         raise ValueError(f"truth_dir {truth_dir} must lie outside the capture root {root} (and vice versa)")
     encoding = normalise_encoding(encoding)
-    camera = default_camera(width, height)
+    camera = default_camera(width, height, fx=fx, baseline_m=baseline_m)
     day_list, plants, tag_ids = _plants(n_clusters, days, seed, camera, levels)
     root.mkdir(parents=True, exist_ok=True)
     truth_dir.mkdir(parents=True, exist_ok=True)

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from smallcrop_pipelines.capture.rig import StereoRig
-from smallcrop_pipelines.fruitlets.classical import segment_fruitlets
+from smallcrop_pipelines.fruitlets.classical import ClassicalParams, segment_fruitlets
 from smallcrop_pipelines.fruitlets.sizing import OCCLUDED_OUTLINE, size_detection
 from smallcrop_pipelines.fruitlets.tags import TagDetection
 from tests.fruitlets.scenes import draw_sphere
@@ -96,7 +96,13 @@ def test_a_flat_textured_disc_without_a_depth_bump_is_rejected():
     assert all(min(f.ellipse[1]) < r_px for f in found)  # nothing of the disc's size (2 r_px)
 
 
-def test_a_fruit_crossed_by_a_stem_is_found_and_sized():
+#: This module's rig images its fruit at 2.4 px/mm, which the segmenter upsamples ×2 (step 0 of
+#: its docstring); these settings segment at the capture's own scale instead.
+OWN_SCALE = ClassicalParams(min_px_per_mm=0.0)
+
+
+@pytest.mark.parametrize("params", [OWN_SCALE, None], ids=["own scale", "upsampled"])
+def test_a_fruit_crossed_by_a_stem_is_found_and_sized(params):
     """A thin stem in front of the fruit (nearer, darker green) hides a band of its outline; the
     rays into the stem are occluded and the fit on the rest gives the fruit's size."""
     image, disparity, tag = _scene([((300, 170), 0.006)])
@@ -104,11 +110,16 @@ def test_a_fruit_crossed_by_a_stem_is_found_and_sized():
     stem = np.abs((xs - 300) + 0.5 * (ys - 170) - 8) < 2.5  # a 5 px wide slanted stem
     image[stem] = (60, 120, 40)
     disparity[stem] = RIG.fx * RIG.baseline_m / (Z_M - 0.02)
-    fruits = segment_fruitlets(image, disparity, RIG, tag)
+    fruits = segment_fruitlets(image, disparity, RIG, tag, params)
     fruit = min(fruits, key=lambda f: np.hypot(*(f.centre_px - [300, 170])))
     assert np.hypot(*(fruit.centre_px - [300, 170])) < 3.0
-    # the rays that meet the stem first (a quarter of them here) see no outline of the fruit's own
-    assert 0.6 < fruit.detection.outline_seen < 0.8
+    if params is OWN_SCALE:
+        # the rays that meet the stem first (a quarter of them here) see no outline of the fruit's own
+        assert 0.6 < fruit.detection.outline_seen < 0.8
+    else:
+        # at twice the pixels the stem's 5 px are 10: most of those rays cross it and find the
+        # fruit's own edge beyond
+        assert fruit.detection.outline_seen >= 0.8
     s = size_detection(fruit.detection, disparity, RIG, min_outline_seen=0.6)
     assert s.diameter_mm == pytest.approx(12.0 * (1 - 0.006 / Z_M), rel=0.08)
 
@@ -487,14 +498,15 @@ def _cut_fruit():
     return image, disparity, tag, leaf
 
 
-def test_a_fruit_cut_by_a_leaf_at_its_depth_is_found_on_its_round_arc():
+@pytest.mark.parametrize("own", [OWN_SCALE, ClassicalParams()], ids=["own scale", "upsampled"])
+def test_a_fruit_cut_by_a_leaf_at_its_depth_is_found_on_its_round_arc(own):
     from dataclasses import replace
-
-    from smallcrop_pipelines.fruitlets.classical import ClassicalParams
 
     image, disparity, tag, leaf = _cut_fruit()
     at_centre = [
-        f for f in segment_fruitlets(image, disparity, RIG, tag) if np.hypot(*(f.centre_px - [300, 170])) < 2
+        f
+        for f in segment_fruitlets(image, disparity, RIG, tag, params=own)
+        if np.hypot(*(f.centre_px - [300, 170])) < 2
     ]
     assert len(at_centre) == 1
     fruit = at_centre[0]
@@ -504,11 +516,11 @@ def test_a_fruit_cut_by_a_leaf_at_its_depth_is_found_on_its_round_arc():
     s = size_detection(fruit.detection, disparity, RIG, min_outline_seen=0.0)
     assert s.diameter_mm == pytest.approx(12.0 * (1 - 0.006 / Z_M), rel=0.06)
     # without the second chance on the round arc the whole fruit is not found (only fragments)
-    plain = replace(ClassicalParams(), consensus_trials=0)
+    plain = replace(own, consensus_trials=0)
     for f in segment_fruitlets(image, disparity, RIG, tag, params=plain):
         assert np.hypot(*(f.centre_px - [300, 170])) > 2 or min(f.ellipse[1]) < 20
     # and an arc that is not shaded as a sphere under the flash is not a fruit
-    strict = replace(ClassicalParams(), max_limb_ratio=0.5)
+    strict = replace(own, max_limb_ratio=0.5)
     log: list[dict] = []
     found = segment_fruitlets(image, disparity, RIG, tag, params=strict, explain=log)
     assert not any(np.hypot(*(f.centre_px - [300, 170])) < 2 for f in found)
@@ -548,3 +560,47 @@ def test_the_segmenter_resource_decodes_the_rigs_encoding_so_an_srgb_capture_seg
         sa, sb = size_detection(a, disparity, RIG), size_detection(b, disparity, RIG)
         assert abs(sa.u_px - sb.u_px) < 0.5 and abs(sa.v_px - sb.v_px) < 0.5
         assert sb.diameter_mm == pytest.approx(sa.diameter_mm, rel=0.03)
+
+
+def test_the_working_scale_follows_the_px_per_mm_at_the_clusters_depth():
+    from dataclasses import replace
+
+    from smallcrop_pipelines.fruitlets.classical import MAX_UPSAMPLE, ClassicalParams, working_upsample
+
+    thesis = replace(RIG, width=1440, height=1080, fx=1750.0, fy=1750.0)
+    assert working_upsample(thesis, 0.2) == working_upsample(thesis, 0.35) == 1  # 8.75, 5 px/mm
+    assert working_upsample(thesis, 0.5) == 2  # 3.5 px/mm
+    half = replace(thesis, fx=875.0, fy=875.0)
+    assert working_upsample(half, 0.265) == 2  # 3.3 px/mm -> 6.6
+    assert working_upsample(RIG, Z_M) * RIG.fx / (Z_M * 1000) >= ClassicalParams().min_px_per_mm
+    assert working_upsample(replace(RIG, fx=50.0), 1.0) == MAX_UPSAMPLE
+    assert working_upsample(half, 0.265, min_px_per_mm=0.0) == 1  # 0: never
+
+
+def test_a_coarse_capture_is_segmented_upsampled_and_its_fruit_come_back_in_its_own_pixels():
+    """This module's rig images the fruit at 2.4 px/mm, so the segmenter works on it upsampled
+    ×2; what it returns is in the capture's pixels: centres, masks, fit points and the
+    disparity, as a fruit drawn there has them."""
+    from smallcrop_pipelines.fruitlets.classical import working_upsample
+
+    assert working_upsample(RIG, Z_M) == 2
+    spheres = [((300, 170), 0.004), ((300 + 0.008 * RIG.fx / Z_M, 170), 0.004)]  # two touching
+    image, disparity, tag = _scene(spheres)
+    log: list[dict] = []
+    fruits = segment_fruitlets(image, disparity, RIG, tag, explain=log)
+    assert len(fruits) == 2
+    r_px = 0.004 * RIG.fx / Z_M  # 9.6 px
+    cover = np.zeros((RIG.height, RIG.width), dtype=int)
+    for f in sorted(fruits, key=lambda f: f.centre_px[0]):
+        (u, v), _ = min(spheres, key=lambda s: np.hypot(s[0][0] - f.centre_px[0], s[0][1] - f.centre_px[1]))
+        assert np.hypot(f.centre_px[0] - u, f.centre_px[1] - v) < 0.5
+        dist = np.hypot(f.detection.fit_points[:, 0] - u, f.detection.fit_points[:, 1] - v)
+        assert np.median(np.abs(dist - r_px)) < 0.6
+        assert f.detection.area_px == pytest.approx(np.pi * r_px**2, rel=0.2)
+        cover += f.detection.full_mask(cover.shape)
+        assert f.disparity_px == pytest.approx(RIG.fx * RIG.baseline_m / (Z_M - 0.004), rel=0.02)
+        s = size_detection(f.detection, disparity, RIG)
+        assert s.diameter_mm == pytest.approx(8.0 * (1 - 0.004 / Z_M), rel=0.05)
+    assert cover.max() == 1  # the masks still do not overlap
+    kept = [e for e in log if e["stage"] == "kept"]
+    assert sorted(round(e["x"]) for e in kept) == sorted(round(f.centre_px[0]) for f in fruits)

@@ -258,6 +258,25 @@ def test_bad_arguments(tmp_path):
     with pytest.raises(ValueError):
         simulate_fruitlet_season(tmp_path / "r", tmp_path / "t", **{**KW, "n_clusters": 0})
     assert default_camera(480, 360).width == 480
+    for bad, field in (({"fx": 10.0}, "fx"), ({"baseline_m": 0.0}, "baseline_m"), ({"fx": float("nan")}, "fx")):
+        with pytest.raises(ValueError, match=f"camera {field} must be"):
+            simulate_fruitlet_season(tmp_path / "r", tmp_path / "t", **{**KW, **bad})
+
+
+def test_another_camera(tmp_path):
+    """Another lens and baseline: rig.yaml says so, the truth's fruit project into its images and
+    the hand-held camera keeps the tag in view."""
+    kw = {**KW, "n_clusters": 2, "days": DAYS[:1], "fx": 800.0, "baseline_m": 0.1}
+    simulate_fruitlet_season(tmp_path / "r", tmp_path / "t", **kw)
+    rig = load_rig(tmp_path / "r" / "rig.yaml")
+    assert (rig.width, rig.height, rig.fx, rig.baseline_m) == (480, 360, 800.0, 0.1)
+    with (tmp_path / "t" / "fruitlets.csv").open() as fh:
+        seen = [r for r in csv.DictReader(fh) if float(r["visible_fraction"]) > 0]
+    assert len(seen) >= 2
+    assert all(0 <= float(r["u_px"]) < 480 and 0 <= float(r["v_px"]) < 360 for r in seen)
+    for cap in iter_fruitlet_season(**kw):
+        assert cap.view.rig.fx == 800.0 and cap.view.rig.baseline_m == 0.1
+        assert (cap.view.kind_mask == 6).sum() > 0  # the tag
 
 
 def _albedo_features(objs) -> np.ndarray:
