@@ -258,7 +258,11 @@ def test_bad_arguments(tmp_path):
     with pytest.raises(ValueError):
         simulate_fruitlet_season(tmp_path / "r", tmp_path / "t", **{**KW, "n_clusters": 0})
     assert default_camera(480, 360).width == 480
-    for bad, field in (({"fx": 10.0}, "fx"), ({"baseline_m": 0.0}, "baseline_m"), ({"fx": float("nan")}, "fx")):
+    for bad, field in (
+        ({"fx": 10.0}, "fx"),
+        ({"baseline_m": 0.0}, "baseline_m"),
+        ({"fx": float("nan")}, "fx"),
+    ):
         with pytest.raises(ValueError, match=f"camera {field} must be"):
             simulate_fruitlet_season(tmp_path / "r", tmp_path / "t", **{**KW, **bad})
 
