@@ -1,8 +1,9 @@
 """Classical fruitlet detector benchmark: recall, precision, sizing and speed, without Dagster.
 
 Run ``.venv/bin/python benchmarks/detection.py [--seeds 101,202] [--clusters 6] [--days 2]
-[--compare] [--limit N] [--explain] [--growth] [--min-outline-seen F] [--diameter-fit FIT]
-[--encoding E] [--left-only] [--width W --height H --fx F --baseline-m B]``. Per seed it
+[--compare [--compare-rev REV]] [--limit N] [--explain] [--growth] [--min-outline-seen F]
+[--diameter-fit FIT] [--encoding E] [--left-only] [--width W --height H --fx F --baseline-m B]
+[--downscale N]``. Per seed it
 
 1. simulates a small season (:func:`smallcrop_pipelines.sim.season.simulate_fruitlet_season`,
    1440×1080, one capture per cluster per day; ``--days 2`` gives the thesis' days 1 and 8;
@@ -41,8 +42,9 @@ intervals behave differently: noise decides the 2-day pairs, the sample the long
 beside the noise-corrected percent (``growth_summary.abscise_percent_corrected``,
 :mod:`~smallcrop_pipelines.growth.noise`).
 
-``--compare`` also runs the committed (``git show HEAD:``) version of the classical module on the
-same captures in the same process and prints both rows and the speed ratio. Never develop on
+``--compare`` also runs the committed (``git show HEAD:``, or ``--compare-rev REV``) version of
+the classical module on the same captures in the same process and prints both rows and the
+speed ratio. Never develop on
 the held-out seed 52021 (``benchmarks/fruitlets.py``) or the association evaluation seeds 9000–9199.
 """
 
@@ -185,10 +187,10 @@ def prepare(
     return folder, records
 
 
-def head_module():
-    """The committed classical module, imported from ``git show HEAD:``."""
+def head_module(rev: str = "HEAD"):
+    """The committed classical module (at ``rev``), imported from ``git show REV:``."""
     src = subprocess.run(
-        ["git", "show", "HEAD:smallcrop_pipelines/fruitlets/classical.py"],
+        ["git", "show", f"{rev}:smallcrop_pipelines/fruitlets/classical.py"],
         cwd=REPO,
         check=True,
         capture_output=True,
@@ -486,6 +488,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--clusters", type=int, default=6)
     ap.add_argument("--days", type=int, default=2)
     ap.add_argument("--compare", action="store_true", help="also run the HEAD version, side by side")
+    ap.add_argument("--compare-rev", default="HEAD", help="the git revision --compare runs (default HEAD)")
     ap.add_argument("--limit", type=int, default=None, help="at most this many captures per seed")
     ap.add_argument("--dump", default=None, help="write the joined match frame (CSV) here")
     ap.add_argument("--explain", action="store_true", help="why each missed target fruit was missed")
@@ -537,7 +540,7 @@ def main(argv: list[str] | None = None) -> int:
 
     versions = {"new": classical.segment_fruitlets}
     if args.compare:
-        versions["main"] = head_module().segment_fruitlets
+        versions["main"] = head_module(args.compare_rev).segment_fruitlets
     all_sizes = {k: [] for k in versions}
     all_truth, all_times = [], {k: [] for k in versions}
     joined_all, explained = [], []

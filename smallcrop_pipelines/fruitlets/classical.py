@@ -212,8 +212,9 @@ class ClassicalParams:
     #: the rays' step windows, ``stray_px``) were set and measured on the thesis camera (fx 1750
     #: px) at 0.2–0.35 m, 5–8.75 px/mm; 4.5 leaves its captures up to 0.39 m as they are.
     #: Development season 1101 (10 clusters × 4 days) rendered at 1440×1080 / 960×720 / 720×540
-    #: (6.6 / 4.4 / 3.3 px/mm at 0.265 m): precision 71 / 58 / 41 % at their own scale; the
-    #: 720×540 one upsampled ×2: 72 % (BENCHMARKS.md).
+    #: (6.6 / 4.4 / 3.3 px/mm at 0.265 m): precision 71 / 58 / 41 % at their own scale, the latter
+    #: two upsampled ×2: 66 / 69 %; over seeds 1101, 2202, 3303 at 720×540 precision 44 → 70 %,
+    #: size MAE 0.47 → 0.34 mm, target recall 89 → 87 % (BENCHMARKS.md, *Other rigs*).
     min_px_per_mm: float = 4.5
 
 
