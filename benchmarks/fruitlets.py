@@ -819,14 +819,21 @@ def run(work: Path, args) -> int:
             kinds,
             wall_s=timing["pipeline_s"],
         )
+    rig = load_rig(root / "rig.yaml")
+    if args.evaluate_only:  # the season DIR holds: its seed is not known here
+        seed, command = "seed not known", f"--evaluate-only --out {work}"
+    else:
+        seed = f"seed {args.seed}"
+        command = f"--clusters {args.clusters} --days {args.days} --seed {args.seed}" + (
+            "" if args.encoding == "linear" else f" --encoding {args.encoding}"
+        )
     header = (
         "## Fruitlets (`benchmarks/fruitlets.py`)\n\n"
         f"Machine: {machine()}. Date: {dt.date.today().isoformat()}. {versions()}.\n"
-        f"Season: {args.clusters} clusters × {len(days)} days ({', '.join(days)}), seed {args.seed}, 1440×1080, "
-        f"{n_captures} captures, images stored {args.encoding}. Command: `.venv/bin/python "
-        f"benchmarks/fruitlets.py --clusters {args.clusters} --days {args.days} --seed {args.seed}"
-        + ("" if args.encoding == "linear" else f" --encoding {args.encoding}")
-        + "`.\n"
+        f"Season: {args.clusters} clusters × {len(days)} days ({', '.join(days)}), {seed}, "
+        f"{rig.width}×{rig.height} (fx {rig.fx:g} px, baseline {rig.baseline_m:g} m), "
+        f"{n_captures} captures, images stored {rig.encoding}. Command: `.venv/bin/python "
+        f"benchmarks/fruitlets.py {command}`.\n"
     )
     print(header)
     print(text)

@@ -802,6 +802,9 @@ def _why(explain: list, stage: str, x: float, y: float, r: float, **values: floa
 
 #: Upsampling stops here (16× the pixels); coarser captures are segmented at 4×.
 MAX_UPSAMPLE = 4
+#: ... and where the upsampled image would pass this many pixels (four 1440×1080 images: the
+#: segmenter's memory stays under ~1 GB).
+MAX_UPSAMPLED_PIXELS = 4 * 1440 * 1080
 
 
 def _cluster_depth_m(tag: TagDetection, disparity: np.ndarray, rig: StereoRig) -> float:
@@ -816,9 +819,12 @@ def working_upsample(
     rig: StereoRig, depth_m: float, min_px_per_mm: float = ClassicalParams.min_px_per_mm
 ) -> int:
     """The integer factor (1 .. :data:`MAX_UPSAMPLE`) that images a fruit at ``depth_m`` with at
-    least ``min_px_per_mm`` px per mm on ``rig`` (1: the capture is fine enough as it is)."""
+    least ``min_px_per_mm`` px per mm on ``rig`` (1: the capture is fine enough as it is), within
+    :data:`MAX_UPSAMPLED_PIXELS`."""
     px_per_mm = rig.fx / (max(depth_m, 1e-3) * 1000.0)
-    return int(min(MAX_UPSAMPLE, max(1, math.ceil(min_px_per_mm / px_per_mm - 1e-6))))
+    k = max(1, math.ceil(min_px_per_mm / px_per_mm - 1e-6))
+    room = max(1, math.isqrt(MAX_UPSAMPLED_PIXELS // max(rig.width * rig.height, 1)))
+    return int(min(k, MAX_UPSAMPLE, room))
 
 
 def _up(x, k: int):

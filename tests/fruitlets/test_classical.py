@@ -575,6 +575,11 @@ def test_the_working_scale_follows_the_px_per_mm_at_the_clusters_depth():
     assert working_upsample(RIG, Z_M) * RIG.fx / (Z_M * 1000) >= ClassicalParams().min_px_per_mm
     assert working_upsample(replace(RIG, fx=50.0), 1.0) == MAX_UPSAMPLE
     assert working_upsample(half, 0.265, min_px_per_mm=0.0) == 1  # 0: never
+    big = replace(RIG, width=4000, height=3000, fx=500.0, fy=500.0)  # a 12 MP wide-angle camera
+    assert working_upsample(big, 0.3) == 1  # 1.7 px/mm, but ×2 would pass MAX_UPSAMPLED_PIXELS
+    assert (
+        working_upsample(replace(big, width=1400, height=1050), 0.3) == 2
+    )  # not 3 (1.7 px/mm): ×2 fills the room
 
 
 def test_a_coarse_capture_is_segmented_upsampled_and_its_fruit_come_back_in_its_own_pixels():
