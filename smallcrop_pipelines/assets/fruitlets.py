@@ -35,7 +35,13 @@ from smallcrop_pipelines.fruitlets.association import CaptureObservation, build_
 from smallcrop_pipelines.fruitlets.centres import depth_supports, fruit_centres_tag, half_window_of
 from smallcrop_pipelines.fruitlets.detections import FruitletDetection, pack, unpack
 from smallcrop_pipelines.fruitlets.sizing import size_record
-from smallcrop_pipelines.fruitlets.tags import TagDetection, cluster_tag, detect_tags, tag_pose_from_stereo
+from smallcrop_pipelines.fruitlets.tags import (
+    TagDetection,
+    cluster_tag,
+    detect_tags,
+    tag_depth_m,
+    tag_pose_from_stereo,
+)
 from smallcrop_pipelines.fruitlets.views import RIGHT, right_view_disparity, segment_right, size_views
 from smallcrop_pipelines.resources.association import FruitletAssociator
 from smallcrop_pipelines.resources.segmentation import FruitletSegmenter
@@ -139,6 +145,12 @@ def fruitlet_masks(
     yield from materialize_captures(context, lambda key: _masks(context, segmentation, arrays, key))
 
 
+#: The coarsest imaging of a cluster (px per mm at its tag's depth) any measurement of this
+#: project covers: the 720×540 seasons of BENCHMARKS.md (*Other rigs*; 2.5–4.4 px/mm at 0.2–0.35
+#: m). A capture coarser than this is segmented and sized as any other, with a warning.
+COARSEST_MEASURED_PX_PER_MM = 2.5
+
+
 def _masks(
     context: dg.AssetExecutionContext, segmentation: FruitletSegmenter, arrays: ArrayStoreResource, key: str
 ) -> CaptureOutput:
@@ -151,11 +163,19 @@ def _masks(
     T_camera_tag = np.full((4, 4), np.nan)
     timings: dict[str, float] = {}
     tag = None
+    px_per_mm = None
     left = arrays.read_array("rectified_frames", key, "left")
     if status == "ok":
         tags = [t for t in _tags_from_arrays(arrays.read("cluster_tags", key)) if t.tag_id == tag_id]
         tag = tags[0]
         disp = arrays.read_array("disparities", key, "disparity_px")
+        px_per_mm = round(rig.fx / (1000.0 * tag_depth_m(tag, disp, rig)), 2)
+        if px_per_mm < COARSEST_MEASURED_PX_PER_MM:
+            context.log.warning(
+                f"{frame_attrs['relpath']}: the cluster is imaged at {px_per_mm:g} px/mm (fx {rig.fx:g} px "
+                f"at the tag's depth), coarser than any rig this project measured "
+                f"({COARSEST_MEASURED_PX_PER_MM:g} px/mm): its sizes may be less accurate than BENCHMARKS.md's"
+            )
         with timed(timings, "segment_s"):
             detections = segmentation.segment(left, disp, rig, tag)
         if segmentation.right_view and detections:
@@ -192,6 +212,7 @@ def _masks(
             "detections": len(detections),
             "in_cluster": n_in,
             "right_view_detections": len(right_detections),
+            **({} if px_per_mm is None else {"cluster_px_per_mm": px_per_mm}),
             "backend": dg.MetadataValue.json(backend),
             **timings,
             "masks": preview(_overlay(left, detections, tag), title="masks"),

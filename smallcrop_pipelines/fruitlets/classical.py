@@ -86,7 +86,7 @@ from scipy.cluster.hierarchy import fcluster, linkage
 
 from smallcrop_pipelines.capture.rig import StereoRig
 from smallcrop_pipelines.fruitlets.detections import FruitletDetection
-from smallcrop_pipelines.fruitlets.tags import TagDetection, tag_disparity, tag_mask
+from smallcrop_pipelines.fruitlets.tags import TagDetection, tag_depth_m, tag_disparity, tag_mask
 
 
 @dataclass(frozen=True)
@@ -807,14 +807,6 @@ MAX_UPSAMPLE = 4
 MAX_UPSAMPLED_PIXELS = 4 * 1440 * 1080
 
 
-def _cluster_depth_m(tag: TagDetection, disparity: np.ndarray, rig: StereoRig) -> float:
-    """The tag's depth (m): from its disparity, else from its side in px as a ~3 cm tag."""
-    d_tag = tag_disparity(tag, disparity)
-    if math.isfinite(d_tag):
-        return rig.depth_m(d_tag)
-    return rig.fx * 0.03 / max(tag.side_px, 1.0)  # a ~3 cm tag, as a last resort
-
-
 def working_upsample(
     rig: StereoRig, depth_m: float, min_px_per_mm: float = ClassicalParams.min_px_per_mm
 ) -> int:
@@ -918,7 +910,7 @@ def segment_fruitlets(
     """
     disparity = np.ascontiguousarray(disparity, dtype=np.float32)
     p = params or ClassicalParams()
-    k = working_upsample(rig, _cluster_depth_m(tag, disparity, rig), p.min_px_per_mm)
+    k = working_upsample(rig, tag_depth_m(tag, disparity, rig), p.min_px_per_mm)
     if k == 1:
         return _segment(image, disparity, rig, tag, p, explain)
     record = None if explain is None else []
@@ -953,7 +945,7 @@ def _segment(
     grey = _luminance(image)
     features = _shading_invariant(image, disparity)
     tmask = tag_mask(tag, (h, w), margin=0.3)
-    z_tag = _cluster_depth_m(tag, disparity, rig)
+    z_tag = tag_depth_m(tag, disparity, rig)
     z_near, z_far = max(0.05, z_tag - p.depth_band_m), z_tag + p.depth_band_m
     r_min = 0.5 * p.min_diameter_mm / 1000 * rig.fx / z_far
     r_max = 0.5 * p.max_diameter_mm / 1000 * rig.fx / z_near

@@ -169,6 +169,20 @@ def tag_disparity(tag: TagDetection, disparity: np.ndarray) -> float:
     return float(np.median(values)) if values.size else float("nan")
 
 
+#: The tag side assumed where the stereo gives no depth on the tag (m): the simulator's tags are
+#: 2–4 cm, a printed cluster tag is of that order.
+ASSUMED_TAG_SIDE_M = 0.03
+
+
+def tag_depth_m(tag: TagDetection, disparity: np.ndarray, rig: StereoRig) -> float:
+    """The tag's depth (m): from its disparity (:func:`tag_disparity`), else — no valid disparity
+    on it — from its side in px as a tag of :data:`ASSUMED_TAG_SIDE_M`, as a last resort."""
+    d_tag = tag_disparity(tag, disparity)
+    if np.isfinite(d_tag):
+        return rig.depth_m(d_tag)
+    return rig.fx * ASSUMED_TAG_SIDE_M / max(tag.side_px, 1.0)
+
+
 #: Least-median-of-squares first fit of the tag plane: hypotheses tried (planes through three
 #: sampled points) and at most this many points scored for each (a fixed-seed sample: the pose
 #: is deterministic).

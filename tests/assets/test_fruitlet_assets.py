@@ -260,3 +260,25 @@ def test_the_same_season_stored_as_srgb_finds_and_sizes_the_fruit_as_the_linear_
     key = str(TableStore(tmp_path / "out" / "smallcrop.duckdb").read("fruitlet_sizes")["capture_key"].iloc[0])
     assert _rig_of(arrays, key)[0].encoding == "srgb"
     assert _rig_of(stores_for_out(out)["arrays"], key)[0].encoding == "linear"
+
+
+def test_each_segmented_capture_says_how_finely_its_cluster_is_imaged(season):
+    """``fruitlet_masks`` metadata ``cluster_px_per_mm``: fx over the tag's depth — this season's
+    720×540 rig (fx 875 px) at 0.2–0.4 m images 2.2–4.4 px/mm; none for a capture without a tag."""
+    import dagster as dg
+
+    from smallcrop_pipelines.runner import open_instance
+
+    _, out, _, _, _ = season
+    instance = open_instance(out)
+    records = instance.fetch_materializations(dg.AssetKey("fruitlet_masks"), limit=200).records
+    seen: dict[str, dict] = {}
+    for record in records:
+        event = record.asset_materialization
+        seen.setdefault(event.metadata["capture"].value, {k: v.value for k, v in event.metadata.items()})
+    assert seen
+    for capture, meta in seen.items():
+        if meta["status"] == "ok":
+            assert 875.0 / 400 <= meta["cluster_px_per_mm"] <= 875.0 / 200, capture
+        elif "notag" in capture:
+            assert "cluster_px_per_mm" not in meta
