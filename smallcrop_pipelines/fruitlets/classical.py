@@ -930,18 +930,9 @@ def segment_fruitlets(
     return [g for g in (_downsampled(f, k) for f in found) if g is not None]
 
 
-def _segment(
-    image: np.ndarray,
-    disparity: np.ndarray,
-    rig: StereoRig,
-    tag: TagDetection,
-    params: ClassicalParams | None = None,
-    explain: list | None = None,
-) -> list[ClassicalFruit]:
-    """:func:`segment_fruitlets` at the capture's own scale."""
-    p = params or ClassicalParams()
+def _segment(image, disparity, rig: StereoRig, tag: TagDetection, p: ClassicalParams, explain) -> list:
+    """:func:`segment_fruitlets` at the capture's own scale (``disparity``: contiguous float32)."""
     h, w = disparity.shape
-    disparity = np.ascontiguousarray(disparity, dtype=np.float32)
     grey = _luminance(image)
     features = _shading_invariant(image, disparity)
     tmask = tag_mask(tag, (h, w), margin=0.3)
