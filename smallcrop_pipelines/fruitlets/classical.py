@@ -3,11 +3,13 @@
 No learning, so it works on any image whose fruitlets are roundish and lit (the project's
 simulator, flash captures). Steps, with every scale derived from the rig and the disparity:
 
-0. **Working scale.** The few settings in pixels (the features' blur, the step windows on the
-   rays, the stray tolerance) hold for fruit imaged at ``min_px_per_mm`` or finer — the
+0. **Working scale.** The settings in pixels that describe the fruit's image (the features'
+   blur, the rays' step windows) hold for fruit imaged at ``min_px_per_mm`` or finer — the
    thesis camera's 5–9 px per mm at 0.2–0.35 m. A rig that images the cluster coarser (a smaller
    sensor, a wider lens, a farther camera) is segmented on its images upsampled by the smallest
-   integer that reaches it (:func:`working_upsample`), and the detections are mapped back.
+   integer that reaches it (:func:`working_upsample`), the settings that describe the camera
+   instead (the edge noise ``stray_px``, the matcher's ``occluder_margin_px``,
+   ``bump_noise_px``, ``depth_edge_px``) grown with it, and the detections are mapped back.
 
 1. **Scales.** The fruit's depth range is taken from the disparities around the tag (the tag
    hangs beside the cluster); diameters ``min_diameter_mm``..``max_diameter_mm`` at those depths
@@ -208,9 +210,9 @@ class ClassicalParams:
     cluster_link_m: float = 0.025
     #: The coarsest imaging (px per mm at the tag's depth) segmented at its own scale; coarser
     #: captures are segmented upsampled by the smallest integer that reaches it
-    #: (:func:`working_upsample`; 0: never upsample). The px settings here (the features' blur,
-    #: the rays' step windows, ``stray_px``) were set and measured on the thesis camera (fx 1750
-    #: px) at 0.2–0.35 m, 5–8.75 px/mm; 4.5 leaves its captures up to 0.39 m as they are.
+    #: (:func:`working_upsample`; 0: never upsample; module docstring, step 0). The px settings
+    #: were set and measured on the thesis camera (fx 1750 px) at 0.2–0.35 m, 5–8.75 px/mm; 4.5
+    #: leaves its captures up to 0.39 m as they are.
     #: Development season 1101 (10 clusters × 4 days) rendered at 1440×1080 / 960×720 / 720×540
     #: (6.6 / 4.4 / 3.3 px/mm at 0.265 m): precision 71 / 58 / 41 % at their own scale, the latter
     #: two upsampled ×2: 66 / 69 %; over seeds 1101, 2202, 3303 at 720×540 precision 44 → 70 %,
