@@ -498,14 +498,14 @@ def _cut_fruit():
     return image, disparity, tag, leaf
 
 
-@pytest.mark.parametrize("own", [OWN_SCALE, ClassicalParams()], ids=["own scale", "upsampled"])
-def test_a_fruit_cut_by_a_leaf_at_its_depth_is_found_on_its_round_arc(own):
+@pytest.mark.parametrize("params", [OWN_SCALE, ClassicalParams()], ids=["own scale", "upsampled"])
+def test_a_fruit_cut_by_a_leaf_at_its_depth_is_found_on_its_round_arc(params):
     from dataclasses import replace
 
     image, disparity, tag, leaf = _cut_fruit()
     at_centre = [
         f
-        for f in segment_fruitlets(image, disparity, RIG, tag, params=own)
+        for f in segment_fruitlets(image, disparity, RIG, tag, params=params)
         if np.hypot(*(f.centre_px - [300, 170])) < 2
     ]
     assert len(at_centre) == 1
@@ -516,11 +516,11 @@ def test_a_fruit_cut_by_a_leaf_at_its_depth_is_found_on_its_round_arc(own):
     s = size_detection(fruit.detection, disparity, RIG, min_outline_seen=0.0)
     assert s.diameter_mm == pytest.approx(12.0 * (1 - 0.006 / Z_M), rel=0.06)
     # without the second chance on the round arc the whole fruit is not found (only fragments)
-    plain = replace(own, consensus_trials=0)
+    plain = replace(params, consensus_trials=0)
     for f in segment_fruitlets(image, disparity, RIG, tag, params=plain):
         assert np.hypot(*(f.centre_px - [300, 170])) > 2 or min(f.ellipse[1]) < 20
     # and an arc that is not shaded as a sphere under the flash is not a fruit
-    strict = replace(own, max_limb_ratio=0.5)
+    strict = replace(params, max_limb_ratio=0.5)
     log: list[dict] = []
     found = segment_fruitlets(image, disparity, RIG, tag, params=strict, explain=log)
     assert not any(np.hypot(*(f.centre_px - [300, 170])) < 2 for f in found)
