@@ -113,12 +113,14 @@ def prepare(
     """Simulate (once) and return the cache folder and its per-capture records (``encoding``: the
     images', ``simulate_fruitlet_season``'s; the same scenes for every encoding; ``camera``:
     ``width``, ``height``, ``fx``, ``baseline_m`` for another camera than the default;
-    ``downscale``: SGBM's, default the resource's)."""
+    ``downscale``: SGBM's, default the resource's for that camera)."""
     from smallcrop_pipelines.assets.stereo import StereoConfig
     from smallcrop_pipelines.fruitlets.tags import cluster_tag, detect_tags
     from smallcrop_pipelines.resources.cameras import ReplayStereoCamera
     from smallcrop_pipelines.resources.disparity import SgbmDisparity
+    from smallcrop_pipelines.sim.generate import default_camera
     from smallcrop_pipelines.sim.season import simulate_fruitlet_season
+    from smallcrop_pipelines.stereo.disparity import auto_downscale
 
     stereo = StereoConfig()  # the pipeline's own search range for fruitlet captures
     distance, tolerance = stereo.working_distance_m("fruitlets"), stereo.depth_tolerance("fruitlets")
@@ -128,7 +130,9 @@ def prepare(
     camera = {k: v for k, v in (camera or {}).items() if v is not None}
     if camera:
         folder = folder.with_name(folder.name + "".join(f"_{k}{v:g}" for k, v in sorted(camera.items())))
-    if downscale is not None:
+    if downscale is None:  # the resource's default for this camera
+        downscale = auto_downscale(default_camera(**camera).rig)
+    if downscale != 2:
         folder = folder.with_name(f"{folder.name}_ds{downscale}")
     done = folder / "done"
     if not done.exists():
@@ -144,7 +148,7 @@ def prepare(
             **camera,
         )
         replay = ReplayStereoCamera(root=str(folder / "captures"))
-        sgbm = SgbmDisparity() if downscale is None else SgbmDisparity(downscale=downscale)
+        sgbm = SgbmDisparity(downscale=downscale)
         for ref in replay.captures():
             frame = replay.read(ref.relpath)
             disp = sgbm.compute(

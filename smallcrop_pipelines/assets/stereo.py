@@ -163,7 +163,8 @@ def _disparity(
         "median_depth_m": float(rig.depth_m(float(np.median(front)))) if front.size else float("nan"),
         "working_distance_m": working_distance_m,
     }
-    attrs = {"backend": disparity.describe(), **stats, **timings}
+    backend = disparity.describe_for(rig)
+    attrs = {"backend": backend, **stats, **timings}
     path = arrays.write("disparities", key, {"disparity_px": disp.astype(np.float32)}, attrs=attrs)
     # flash captures leave the dark background invalid, so a low share is normal; almost none
     # means the working distance (search range) or the rig is wrong
@@ -174,7 +175,7 @@ def _disparity(
     return CaptureOutput(
         metadata={
             "capture": frame_attrs["relpath"],
-            "backend": dg.MetadataValue.json(disparity.describe()),
+            "backend": dg.MetadataValue.json(backend),
             **{k: dg.MetadataValue.float(v) for k, v in stats.items()},
             **timings,
             "zarr_group": path,

@@ -49,6 +49,7 @@ from smallcrop_pipelines.sim.season import SeasonLevels
 from smallcrop_pipelines.stereo.disparity import (
     FRUITLET_DEPTH_TOLERANCE,
     FRUITLET_WORKING_DISTANCE_M,
+    auto_downscale,
     matching_half_window_px,
 )
 
@@ -280,8 +281,8 @@ def noisy_disparity(
 #: :func:`~smallcrop_pipelines.stereo.reproject.disparity_from_depth` with the faults of
 #: :func:`noisy_disparity`.
 DISPARITY_SOURCES = ("sgbm", "depth")
-#: The SGBM backend's defaults (``resources.disparity.SgbmDisparity``); matching is at half of
-#: 1440 px width, so smaller captures are matched at a proportionally finer scale.
+#: The SGBM backend's defaults (``resources.disparity.SgbmDisparity``); matching is at about 720 px
+#: width (:func:`~smallcrop_pipelines.stereo.disparity.auto_downscale`).
 SGBM_BLOCK_SIZE_PX = 5
 #: The depth band (working distance m, relative tolerance) SGBM searches: the pipeline's fruitlet
 #: band by default (:data:`~smallcrop_pipelines.stereo.disparity.FRUITLET_WORKING_DISTANCE_M`).
@@ -292,12 +293,6 @@ SGBM_BAND = (FRUITLET_WORKING_DISTANCE_M, FRUITLET_DEPTH_TOLERANCE)
 LEGACY_SGBM_BAND = (0.3, 1.0 / 3.0)
 
 
-def sgbm_downscale_of(rig: StereoRig) -> int:
-    """The factor :func:`sgbm_disparity_of` matches at: 2 at 1440 px width, proportionally less for
-    smaller captures (at least 1)."""
-    return max(1, int(round(2 * rig.width / 1440)))
-
-
 def sgbm_disparity_of(
     left: np.ndarray, right: np.ndarray, rig: StereoRig, band: tuple[float, float] = SGBM_BAND
 ) -> np.ndarray:
@@ -306,7 +301,7 @@ def sgbm_disparity_of(
     from smallcrop_pipelines.stereo.disparity import MIN_TEXTURE_SNR, sgbm_disparity, working_range_px
 
     min_d, num_d = working_range_px(rig, *band)
-    downscale = sgbm_downscale_of(rig)
+    downscale = auto_downscale(rig)
     return sgbm_disparity(
         left,
         right,
@@ -383,7 +378,7 @@ def labelled_capture(
     tag = tags[0]
     if source == "sgbm":
         disparity = sgbm_disparity_of(view.left, view.right, rig, sgbm_band)
-        half_window = matching_half_window_px(SGBM_BLOCK_SIZE_PX, sgbm_downscale_of(rig))
+        half_window = matching_half_window_px(SGBM_BLOCK_SIZE_PX, auto_downscale(rig))
     else:  # no matching block carries an occluder's disparity over
         disparity = noisy_disparity(view.depth_m, rig, rng, noise)
         half_window = 0.0

@@ -216,7 +216,8 @@ class ClassicalParams:
     #: Development season 1101 (10 clusters × 4 days) rendered at 1440×1080 / 960×720 / 720×540
     #: (6.6 / 4.4 / 3.3 px/mm at 0.265 m): precision 71 / 58 / 41 % at their own scale, the latter
     #: two upsampled ×2: 66 / 69 %; over seeds 1101, 2202, 3303 at 720×540 precision 44 → 70 %,
-    #: size MAE 0.47 → 0.34 mm, target recall 89 → 87 % (BENCHMARKS.md, *Other rigs*).
+    #: size MAE 0.47 → 0.34 mm, target recall 89 → 87 % (with SGBM at full resolution there, its
+    #: default now: precision 69 %, MAE 0.33 mm, recall 91 %; BENCHMARKS.md, *Other rigs*).
     min_px_per_mm: float = 4.5
 
 

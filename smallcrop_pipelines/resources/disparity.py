@@ -28,6 +28,7 @@ from smallcrop_pipelines.errors import InputError
 from smallcrop_pipelines.stereo.disparity import (
     DEPTH_TOLERANCE,
     MIN_TEXTURE_SNR,
+    auto_downscale,
     depth_range_m,
     sgbm_disparity,
     working_range_px,
@@ -84,6 +85,11 @@ class DisparityBackend(dg.ConfigurableResource, ABC):
     def describe(self) -> dict[str, Any]:
         """JSON-able description for run metadata; ``"name"`` is the registry key."""
 
+    def describe_for(self, rig: StereoRig) -> dict[str, Any]:
+        """:meth:`describe` with what a setting resolved to for pairs of ``rig`` (what the
+        ``disparities`` asset records beside each capture's disparity)."""
+        return self.describe()
+
 
 class SgbmDisparity(DisparityBackend):
     """OpenCV semi-global block matching (:func:`~smallcrop_pipelines.stereo.disparity.sgbm_disparity`).
@@ -103,8 +109,13 @@ class SgbmDisparity(DisparityBackend):
         default=DEPTH_TOLERANCE,
         description="Relative half-width of the searched depth band around the working distance.",
     )
-    downscale: int = Field(
-        default=2, description="Match at 1/downscale resolution (2: ~0.15 s for 1440×1080 at 0.2 m, 2 cores)."
+    downscale: int | None = Field(
+        default=None,
+        description=(
+            "Match at 1/downscale resolution; null (default): the factor that matches the image "
+            "about 720 px wide (stereo.disparity.auto_downscale: 2 at 1440 px, ~0.15 s for "
+            "1440×1080 at 0.2 m on 2 cores; 1 below 1080 px)."
+        ),
     )
     block_size_px: int = Field(default=5, description="Odd SGBM block size in px of the matched image.")
     min_texture_snr: float | None = Field(
@@ -135,7 +146,7 @@ class SgbmDisparity(DisparityBackend):
             min_disparity_px=min_d,
             num_disparities=num_d,
             block_size_px=self.block_size_px,
-            downscale=self.downscale,
+            downscale=auto_downscale(rig) if self.downscale is None else self.downscale,
             min_texture_snr=self.min_texture_snr,
         )
 
@@ -147,10 +158,16 @@ class SgbmDisparity(DisparityBackend):
             "method": "OpenCV StereoSGBM MODE_SGBM_3WAY",
             "working_distance_m": self.working_distance_m,
             "depth_tolerance": self.depth_tolerance,
-            "downscale": self.downscale,
+            "downscale": "auto" if self.downscale is None else self.downscale,
             "block_size_px": self.block_size_px,
             "min_texture_snr": self.min_texture_snr,
             "opencv": cv2.__version__,
+        }
+
+    def describe_for(self, rig: StereoRig) -> dict[str, Any]:
+        return {
+            **self.describe(),
+            "downscale": auto_downscale(rig) if self.downscale is None else self.downscale,
         }
 
 

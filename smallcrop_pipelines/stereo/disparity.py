@@ -166,6 +166,19 @@ def working_range_px(
     return disparity_range_px(rig, *depth_range_m(working_distance_m, depth_tolerance))
 
 
+#: The width the default camera's images are matched at (1440 px at half resolution).
+MATCHED_WIDTH_PX = 720
+
+
+def auto_downscale(rig: StereoRig) -> int:
+    """The factor to match ``rig``'s pairs at when none is configured: the one that brings the
+    image nearest :data:`MATCHED_WIDTH_PX` wide — 2 at 1440 px, 1 below 1080 px, 3 above 1800 px —
+    so that a fruit spans about as many matched pixels on a smaller or larger sensor of the same
+    field of view. (720×540 fruitlet seasons matched at half resolution, 360 px wide, lost target
+    recall: seeds 1101, 2202, 3303 86.7 → 90.7 % at full resolution; BENCHMARKS.md, *Other rigs*.)"""
+    return max(1, int(round(rig.width / MATCHED_WIDTH_PX)))
+
+
 # --------------------------------------------------------------------------- matching
 
 

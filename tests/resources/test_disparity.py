@@ -52,11 +52,13 @@ class TestSgbmBackend:
         backend = SgbmDisparity(working_distance_m=0.25)
         disp = backend.compute(left, right, RIG, working_distance_m=0.6)
         assert not (np.abs(disp - truth) < 2).any()
-        assert np.nanmax(disp) <= 36 / 0.4 - 6 + 2
+        valid = disp[np.isfinite(disp)]
+        assert valid.size == 0 or valid.max() <= 36 / 0.4 - 6 + 2
 
     def test_describe(self):
         info = SgbmDisparity().describe()
-        assert info["name"] == "sgbm" and info["working_distance_m"] == 0.3 and info["downscale"] == 2
+        assert info["name"] == "sgbm" and info["working_distance_m"] == 0.3 and info["downscale"] == "auto"
+        assert SgbmDisparity(downscale=2).describe()["downscale"] == 2
         assert info["min_texture_snr"] == MIN_TEXTURE_SNR == 2.0
         assert SgbmDisparity(min_texture_snr=None).describe()["min_texture_snr"] is None
         assert SgbmDisparity(min_texture_snr=3.0).describe()["min_texture_snr"] == 3.0
@@ -71,12 +73,31 @@ class TestSgbmBackend:
         )
         lo, num = working_range_px(RIG, 0.25)
         off = SgbmDisparity(working_distance_m=0.25, min_texture_snr=None).compute(left, right, RIG)
-        expected = sgbm_disparity(left, right, min_disparity_px=lo, num_disparities=num, min_texture_snr=None)
+        expected = sgbm_disparity(
+            left, right, min_disparity_px=lo, num_disparities=num, min_texture_snr=None, downscale=1
+        )  # a 480 px wide rig is matched at full resolution (auto_downscale)
         assert off.tobytes() == expected.tobytes()
         assert np.isfinite(off).mean() > 0.05
         assert np.isfinite(SgbmDisparity(working_distance_m=0.25).compute(left, right, RIG)).mean() < 0.002
         with pytest.raises(ValueError, match="min_texture_snr"):
             SgbmDisparity(min_texture_snr=-1.0).compute(left, right, RIG)
+
+    def test_the_default_downscale_matches_about_720_px_wide(self):
+        from dataclasses import replace
+
+        from smallcrop_pipelines.stereo.disparity import auto_downscale
+
+        widths = [480, 720, 1079, 1080, 1440, 1800, 1801, 2880]
+        assert [auto_downscale(replace(RIG, width=w)) for w in widths] == [1, 1, 1, 2, 2, 2, 3, 4]
+        left, right, _ = plane_pair(RIG, 0.25, seed=4)
+        lo, num = working_range_px(RIG, 0.25)
+        auto = SgbmDisparity(working_distance_m=0.25).compute(left, right, RIG)
+        full = sgbm_disparity(left, right, min_disparity_px=lo, num_disparities=num, downscale=1)
+        assert auto.tobytes() == full.tobytes()
+        # what the disparities asset records beside each capture: the factor used
+        assert SgbmDisparity().describe_for(RIG)["downscale"] == 1
+        assert SgbmDisparity().describe_for(replace(RIG, width=1440))["downscale"] == 2
+        assert SgbmDisparity(downscale=3).describe_for(RIG)["downscale"] == 3
 
     def test_texture_filter_off_in_a_dagster_run(self):
         left, right, truth = plane_pair(RIG, 0.25, seed=4)
