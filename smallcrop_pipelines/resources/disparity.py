@@ -146,7 +146,7 @@ class SgbmDisparity(DisparityBackend):
             min_disparity_px=min_d,
             num_disparities=num_d,
             block_size_px=self.block_size_px,
-            downscale=auto_downscale(rig) if self.downscale is None else self.downscale,
+            downscale=self.downscale_for(rig),
             min_texture_snr=self.min_texture_snr,
         )
 
@@ -164,11 +164,12 @@ class SgbmDisparity(DisparityBackend):
             "opencv": cv2.__version__,
         }
 
+    def downscale_for(self, rig: StereoRig) -> int:
+        """The factor pairs of ``rig`` are matched at (the configured one, else :func:`auto_downscale`)."""
+        return auto_downscale(rig) if self.downscale is None else self.downscale
+
     def describe_for(self, rig: StereoRig) -> dict[str, Any]:
-        return {
-            **self.describe(),
-            "downscale": auto_downscale(rig) if self.downscale is None else self.downscale,
-        }
+        return {**self.describe(), "downscale": self.downscale_for(rig)}
 
 
 class TorchScriptDisparity(DisparityBackend):
