@@ -328,7 +328,7 @@ def _candidates(grey: np.ndarray, radii_px: np.ndarray, min_blob: float, exclude
         win = max(3, int(2 * s) | 1)
         peaks = (resp == cv2.dilate(resp, np.ones((win, win), np.uint8))) & (resp > min_blob)
         ys, xs = np.nonzero(peaks)
-        X, Y = (xs + 0.5) * f - 0.5, (ys + 0.5) * f - 0.5
+        X, Y = _up(xs, f), _up(ys, f)  # the level's pixel centres in the image
         xi, yi = np.round(X).astype(int), np.round(Y).astype(int)
         ok = (xi >= 0) & (xi < w) & (yi >= 0) & (yi < h)
         ok[ok] = ~exclude[yi[ok], xi[ok]]
@@ -913,9 +913,10 @@ def segment_fruitlets(
     """
     disparity = np.ascontiguousarray(disparity, dtype=np.float32)
     p = params or ClassicalParams()
-    k = working_upsample(rig, tag_depth_m(tag, disparity, rig), p.min_px_per_mm)
+    z_tag = tag_depth_m(tag, disparity, rig)
+    k = working_upsample(rig, z_tag, p.min_px_per_mm)
     if k == 1:
-        return _segment(image, disparity, rig, tag, p, explain)
+        return _segment(image, disparity, rig, tag, z_tag, p, explain)
     record = None if explain is None else []
     # the disparity's noise and spread are the matcher's, at the capture's own scale: its margins
     # in px grow with the image
@@ -926,20 +927,24 @@ def segment_fruitlets(
         depth_edge_px=p.depth_edge_px * k,
         stray_px=p.stray_px * k,
     )
-    found = _segment(*_upsampled(image, disparity, rig, tag, k), p_up, record)
+    image, disparity, rig, tag = _upsampled(image, disparity, rig, tag, k)
+    # the tag's depth again, on the upsampled disparity (its median over the tag's pixels there)
+    found = _segment(image, disparity, rig, tag, tag_depth_m(tag, disparity, rig), p_up, record)
     if explain is not None:
         for e in record:
             explain.append({**e, "x": float(_down(e["x"], k)), "y": float(_down(e["y"], k)), "r": e["r"] / k})
     return [g for g in (_downsampled(f, k) for f in found) if g is not None]
 
 
-def _segment(image, disparity, rig: StereoRig, tag: TagDetection, p: ClassicalParams, explain) -> list:
-    """:func:`segment_fruitlets` at the capture's own scale (``disparity``: contiguous float32)."""
+def _segment(
+    image, disparity, rig: StereoRig, tag: TagDetection, z_tag: float, p: ClassicalParams, explain
+) -> list:
+    """:func:`segment_fruitlets` at the capture's own scale (``disparity``: contiguous float32;
+    ``z_tag``: the tag's depth, m, as :func:`~smallcrop_pipelines.fruitlets.tags.tag_depth_m`)."""
     h, w = disparity.shape
     grey = _luminance(image)
     features = _shading_invariant(image, disparity)
     tmask = tag_mask(tag, (h, w), margin=0.3)
-    z_tag = tag_depth_m(tag, disparity, rig)
     z_near, z_far = max(0.05, z_tag - p.depth_band_m), z_tag + p.depth_band_m
     r_min = 0.5 * p.min_diameter_mm / 1000 * rig.fx / z_far
     r_max = 0.5 * p.max_diameter_mm / 1000 * rig.fx / z_near
