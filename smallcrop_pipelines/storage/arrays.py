@@ -715,7 +715,10 @@ class ArrayStore:
         """The group name holding the current whole version: the real name, else the newest whole
         ``~old~`` version (a replacement caught between its two moves), else ``None``."""
         b = self._backend
-        for _attempt in range(2):  # again, in case a replacement finished while we looked
+        # again, in case a replacement finished while we looked (its new version installed and
+        # its old one removed between our look at the real name and our listing): several
+        # writers of one partition can do that look after look
+        for _attempt in range(_READ_ATTEMPTS):
             if b.is_whole(b.join(asset, partition)):
                 return partition
             prefix = f"{partition}{_SEP}{_OLD}{_SEP}"

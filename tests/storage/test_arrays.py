@@ -445,6 +445,27 @@ def test_read_retries_when_partition_is_replaced_while_reading(store, monkeypatc
     assert len(calls) == 2
 
 
+def test_a_partition_missed_mid_replacement_on_several_looks_is_still_found(store, monkeypatch):
+    """Each look (the real name, then the ``~old~`` versions) can fall between another writer's
+    moves; a few such looks in a row (CI caught two, under four writers) still find the version."""
+    store.write(ASSET, PART, {"x": np.arange(3.0)})
+    backend = store._backend
+    real_is_whole = backend.is_whole
+    missed = []
+
+    def caught_between_moves(path):
+        if len(missed) < 3:  # three looks in a row see neither the real name nor an old version
+            missed.append(path)
+            return False
+        return real_is_whole(path)
+
+    monkeypatch.setattr(backend, "is_whole", caught_between_moves)
+    assert_same(store.read(ASSET, PART), {"x": np.arange(3.0)})
+    assert len(missed) == 3
+    with pytest.raises(PartitionNotFoundError):  # one that is not there is still not found
+        store.read(ASSET, "2021-05-18__none")
+
+
 # ----------------------------------------------------------------------------- delete
 
 
