@@ -3,15 +3,17 @@
 Run ``.venv/bin/python benchmarks/detection.py [--seeds 101,202] [--clusters 6] [--days 2]
 [--compare [--compare-rev REV]] [--limit N] [--explain] [--growth] [--min-outline-seen F]
 [--diameter-fit FIT] [--encoding E] [--left-only] [--width W --height H --fx F --baseline-m B]
-[--downscale N]``. Per seed it
+[--downscale N] [--distance-m NEAR FAR]``. Per seed it
 
 1. simulates a small season (:func:`smallcrop_pipelines.sim.season.simulate_fruitlet_season`,
    1440×1080, one capture per cluster per day; ``--days 2`` gives the thesis' days 1 and 8;
    ``--encoding srgb``: the same scenes stored as a camera's sRGB images; ``--width``,
    ``--height``, ``--fx``, ``--baseline-m``: another camera — the pipeline must hold its accuracy
-   on any rig, nothing in it is tuned to the default's pixels) and
-   caches the captures, their SGBM disparities and cluster tags under ``/tmp/det_cache/`` (so a
-   second run only segments);
+   on any rig, nothing in it is tuned to the default's pixels; ``--distance-m NEAR FAR``: the
+   hand-held camera held nearer or farther) and
+   caches the captures, their SGBM disparities (over the band the ``disparities`` asset searches:
+   :func:`~smallcrop_pipelines.stereo.disparity.search_band`) and cluster tags under
+   ``/tmp/det_cache/`` (so a second run only segments);
 2. per capture runs the in-process chain of the fruitlet pipeline: the left image
    (``ReplayStereoCamera.read``), ``SgbmDisparity().compute`` over the pipeline's fruitlet search range,
    ``detect_tags`` + ``cluster_tag``, :func:`~smallcrop_pipelines.fruitlets.classical.segment_fruitlets`
@@ -102,6 +104,10 @@ def _days(n: int) -> list[str]:
     return list(DAYS[:n])
 
 
+def _npz(folder: Path, relpath: str) -> Path:
+    return folder / (relpath.replace("/", "__") + ".npz")
+
+
 def prepare(
     seed: int,
     clusters: int,
@@ -109,18 +115,20 @@ def prepare(
     encoding: str | float = "linear",
     camera: dict | None = None,
     downscale: int | None = None,
+    distance_m: tuple[float, float] | None = None,
 ) -> tuple[Path, list[dict]]:
     """Simulate (once) and return the cache folder and its per-capture records (``encoding``: the
     images', ``simulate_fruitlet_season``'s; the same scenes for every encoding; ``camera``:
     ``width``, ``height``, ``fx``, ``baseline_m`` for another camera than the default;
-    ``downscale``: SGBM's, default the resource's for that camera)."""
+    ``downscale``: SGBM's, default the resource's for that camera; ``distance_m``: the hand-held
+    camera's range, default the simulator's)."""
     from smallcrop_pipelines.assets.stereo import StereoConfig
     from smallcrop_pipelines.fruitlets.tags import cluster_tag, detect_tags
     from smallcrop_pipelines.resources.cameras import ReplayStereoCamera
     from smallcrop_pipelines.resources.disparity import SgbmDisparity
     from smallcrop_pipelines.sim.generate import default_camera
     from smallcrop_pipelines.sim.season import simulate_fruitlet_season
-    from smallcrop_pipelines.stereo.disparity import auto_downscale
+    from smallcrop_pipelines.stereo.disparity import auto_downscale, search_band
 
     stereo = StereoConfig()  # the pipeline's own search range for fruitlet captures
     distance, tolerance = stereo.working_distance_m("fruitlets"), stereo.depth_tolerance("fruitlets")
@@ -134,10 +142,12 @@ def prepare(
         downscale = auto_downscale(default_camera(**camera).rig)
     if downscale != 2:
         folder = folder.with_name(f"{folder.name}_ds{downscale}")
+    if distance_m is not None:
+        folder = folder.with_name(f"{folder.name}_at{distance_m[0]:g}-{distance_m[1]:g}")
     done = folder / "done"
+    t0 = time.perf_counter()
     if not done.exists():
         folder.mkdir(parents=True, exist_ok=True)
-        t0 = time.perf_counter()
         simulate_fruitlet_season(
             folder / "captures",
             folder / "truth",
@@ -146,35 +156,46 @@ def prepare(
             seed=seed,
             encoding=encoding,
             **camera,
+            **({} if distance_m is None else {"distance_m": distance_m}),
         )
         replay = ReplayStereoCamera(root=str(folder / "captures"))
-        sgbm = SgbmDisparity(downscale=downscale)
         for ref in replay.captures():
             frame = replay.read(ref.relpath)
-            disp = sgbm.compute(
-                frame.left, frame.right, frame.rig, working_distance_m=distance, depth_tolerance=tolerance
-            )
             tags = detect_tags(frame.left)
             try:
                 tag = cluster_tag(tags, ref.relpath)
             except Exception:  # no usable tag: the pipeline does not segment this capture
                 continue
             np.savez_compressed(
-                folder / (ref.relpath.replace("/", "__") + ".npz"),
-                disparity=disp,
+                _npz(folder, ref.relpath),
                 corners=tag.corners_px,
                 tag=np.array([tag.tag_id, tag.hamming, tag.decision_margin], dtype=np.float64),
             )
         done.write_text("ok")
-        print(f"[seed {seed}] simulated + disparities in {time.perf_counter() - t0:.0f} s", flush=True)
     replay = ReplayStereoCamera(root=str(folder / "captures"))
-    records = []
+    sgbm = SgbmDisparity(downscale=downscale)
+    records, computed = [], 0
     for npz in sorted(folder.glob("*.npz")):
         relpath = npz.stem.replace("__", "/")
-        z = np.load(npz)
+        z = dict(np.load(npz))
+        frame = replay.read(relpath)
+        if "band_m" not in z:  # the pipeline's search band (disparities asset), once per capture
+            band = search_band(
+                frame.left, frame.right, frame.rig, distance, tolerance, auto_downscale(frame.rig)
+            )
+            if band.working_distance_m != distance or "disparity" not in z:
+                z["disparity"] = sgbm.compute(
+                    frame.left,
+                    frame.right,
+                    frame.rig,
+                    working_distance_m=band.working_distance_m,
+                    depth_tolerance=tolerance,
+                )
+                computed += 1
+            z["band_m"] = np.float64(band.working_distance_m)
+            np.savez_compressed(npz, **z)
         c = z["corners"]
         tid, ham, margin = z["tag"]
-        frame = replay.read(relpath)
         parts = relpath.split("/")
         records.append(
             {
@@ -187,6 +208,11 @@ def prepare(
                 "disparity": z["disparity"],
                 "tag": TagDetection(int(tid), c, c.mean(axis=0), int(ham), float(margin)),
             }
+        )
+    if computed:
+        print(
+            f"[seed {seed}] disparities of {computed} capture(s) in {time.perf_counter() - t0:.0f} s",
+            flush=True,
         )
     return folder, records
 
@@ -524,6 +550,14 @@ def main(argv: list[str] | None = None) -> int:
         )
     ap.add_argument("--downscale", type=int, default=None, help="SGBM's downscale (default: the resource's)")
     ap.add_argument(
+        "--distance-m",
+        type=float,
+        nargs=2,
+        metavar=("NEAR", "FAR"),
+        default=None,
+        help="the hand-held camera's distance range, m (default: the simulator's, 0.2 0.35)",
+    )
+    ap.add_argument(
         "--growth", action="store_true", help="the abscise percent with perfect association and class"
     )
     ap.add_argument(
@@ -560,7 +594,10 @@ def main(argv: list[str] | None = None) -> int:
             "fx": args.fx,
             "baseline_m": args.baseline_m,
         }
-        folder, records = prepare(seed, args.clusters, args.days, encoding, sim_camera, args.downscale)
+        distance = None if args.distance_m is None else tuple(args.distance_m)
+        folder, records = prepare(
+            seed, args.clusters, args.days, encoding, sim_camera, args.downscale, distance
+        )
         records = records[: args.limit] if args.limit else records
         truth, _ = load_truth(folder / "truth")
         keep = {(r["day"], r["capture"]) for r in records}

@@ -73,6 +73,14 @@ def _parser() -> argparse.ArgumentParser:
                 help="focal length, px (default: 1750 at 1440 px wide, scaled with --width)",
             )
             p.add_argument("--baseline-m", type=float, default=0.06, help="stereo baseline, m (default 0.06)")
+            p.add_argument(
+                "--distance-m",
+                type=float,
+                nargs=2,
+                metavar=("NEAR", "FAR"),
+                default=None,
+                help="range of the hand-held camera's distance to the cluster, m (default 0.2 0.35)",
+            )
         else:
             p.add_argument("--frames", type=int, default=None)
     scene = sim_sub.add_parser("scene", help="a random plant scene (scene.yaml + meshes)")
@@ -367,7 +375,7 @@ def _season_days(text: str | None, command: str) -> list:
 def cmd_simulate_fruitlets(args: argparse.Namespace) -> int:
     from smallcrop_pipelines.capture.rig import normalise_encoding
     from smallcrop_pipelines.sim.generate import default_camera
-    from smallcrop_pipelines.sim.season import simulate_fruitlet_season
+    from smallcrop_pipelines.sim.season import hand_held_distance_m, simulate_fruitlet_season
 
     days = _season_days(args.days, "simulate fruitlets")
     clusters = 4 if args.clusters is None else args.clusters
@@ -377,8 +385,11 @@ def cmd_simulate_fruitlets(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"smallcrop: simulate fruitlets: --encoding {exc}", file=sys.stderr)
         return 2
+    distance = {} if args.distance_m is None else {"distance_m": tuple(args.distance_m)}
     try:
         default_camera(args.width, args.height, fx=args.fx, baseline_m=args.baseline_m)
+        if distance:
+            hand_held_distance_m(distance["distance_m"])
     except ValueError as exc:
         print(f"smallcrop: simulate fruitlets: {exc}", file=sys.stderr)
         return 2
@@ -393,6 +404,7 @@ def cmd_simulate_fruitlets(args: argparse.Namespace) -> int:
         height=args.height,
         fx=args.fx,
         baseline_m=args.baseline_m,
+        **distance,
     )
     print(
         f"wrote {len(written)} capture(s) of {clusters} cluster(s) over {len(days)} day(s) under {args.out} "

@@ -161,6 +161,23 @@ def test_simulate_fruitlets_writes_the_contract_layout(tmp_path, capsys):
     assert "camera baseline_m must be 0.005..0.5 m (got 2.0)" in capsys.readouterr().err
     assert main([*argv, "--width", "640", "--fx", "20"]) == 2
     assert "camera fx must be 80..12800 px for 640 px wide (got 20.0)" in capsys.readouterr().err
+    far = ["--out", str(tmp_path / "far"), "--truth", str(tmp_path / "far_truth"), "--clusters", "1"]
+    far_args = [
+        *far,
+        "--days",
+        "2024-05-01",
+        "--width",
+        "320",
+        "--height",
+        "240",
+        "--distance-m",
+        "0.45",
+        "0.5",
+    ]
+    assert main(["simulate", "fruitlets", *far_args]) == 0
+    assert "wrote 1 capture(s)" in capsys.readouterr().out
+    assert main([*argv, "--distance-m", "0.5", "0.4"]) == 2
+    assert "distance_m must be near <= far within 0.05..3 m (got 0.5, 0.4)" in capsys.readouterr().err
 
 
 def test_a_batch_that_failed_as_a_whole_while_every_capture_succeeded_is_reported(tmp_path, capsys):

@@ -18,7 +18,14 @@ from smallcrop_pipelines.capture.rig import StereoRig, UnrectifiedRig, rig_from_
 from smallcrop_pipelines.resources.cameras import ReplayStereoCamera
 from smallcrop_pipelines.resources.disparity import DisparityBackend
 from smallcrop_pipelines.resources.stores import ArrayStoreResource, TableStoreResource
-from smallcrop_pipelines.stereo.disparity import FRUITLET_DEPTH_TOLERANCE, FRUITLET_WORKING_DISTANCE_M
+from smallcrop_pipelines.stereo.disparity import (
+    FRUITLET_DEPTH_TOLERANCE,
+    FRUITLET_WORKING_DISTANCE_M,
+    SearchBand,
+    auto_downscale,
+    depth_range_m,
+    search_band,
+)
 from smallcrop_pipelines.stereo.rectify import rectification_for, rectify_pair
 from smallcrop_pipelines.stereo.reproject import points_from_disparity
 
@@ -31,7 +38,10 @@ class StereoConfig(dg.Config):
     A hand-held fruitlet capture is taken at about 0.2–0.35 m from the cluster, whose fruit hang
     up to a few centimetres in front of and behind its tag: 0.265 m ± 40 % covers 0.16–0.37 m.
     A panicle scan is taken at about 0.3 m (± the backend's default band, 1/3). The disparity
-    backend derives its search range from the rig and these.
+    backend derives its search range from the rig and these. A capture whose subject lies
+    outside its section's band (held nearer or farther than expected) is searched around the
+    subject's depth instead, found by sparse matches (``follow_scene``;
+    :func:`~smallcrop_pipelines.stereo.disparity.search_band`).
     """
 
     fruitlets_working_distance_m: float = FRUITLET_WORKING_DISTANCE_M
@@ -39,6 +49,9 @@ class StereoConfig(dg.Config):
     sorghum_working_distance_m: float = 0.3
     #: ``None``: the disparity backend's own band.
     sorghum_depth_tolerance: float | None = None
+    #: Re-centre the band on the capture's subject when it lies outside the section's band
+    #: (``search_band``); false: always the section's band.
+    follow_scene: bool = True
 
     def working_distance_m(self, section: str) -> float:
         return {"fruitlets": self.fruitlets_working_distance_m, "sorghum": self.sorghum_working_distance_m}[
@@ -143,15 +156,26 @@ def _disparity(
 ) -> CaptureOutput:
     rig, frame_attrs = _rig_of(arrays, key)
     pair = arrays.read("rectified_frames", key)
-    working_distance_m = config.working_distance_m(frame_attrs["section"])
+    section = frame_attrs["section"]
+    configured_m = config.working_distance_m(section)
+    tolerance = disparity.depth_tolerance_for(config.depth_tolerance(section))
     timings: dict[str, float] = {}
+    with timed(timings, "band_s"):
+        if config.follow_scene:
+            band = search_band(pair["left"], pair["right"], rig, configured_m, tolerance, auto_downscale(rig))
+        else:
+            band = SearchBand(configured_m, tolerance, "configured", 0, float("nan"))
+    working_distance_m = band.working_distance_m
+    if band.source == "scene":
+        near, far = depth_range_m(configured_m, tolerance)
+        context.log.info(
+            f"{frame_attrs['relpath']}: the subject is at {band.subject_depth_m:.2f} m, not well inside "
+            f"the {section} band {near:.2f}–{far:.2f} m: disparities searched around it instead "
+            f"({band.working_distance_m:.2f} m ± {tolerance:.0%})"
+        )
     with timed(timings, "disparity_s"):
         disp = disparity.compute(
-            pair["left"],
-            pair["right"],
-            rig,
-            working_distance_m=working_distance_m,
-            depth_tolerance=config.depth_tolerance(frame_attrs["section"]),
+            pair["left"], pair["right"], rig, working_distance_m=working_distance_m, depth_tolerance=tolerance
         )
     values = disp[np.isfinite(disp)]
     front = values[values + rig.doffs_px > 0]  # in front of the camera
@@ -162,9 +186,16 @@ def _disparity(
         "max_disparity_px": float(values.max()) if values.size else float("nan"),
         "median_depth_m": float(rig.depth_m(float(np.median(front)))) if front.size else float("nan"),
         "working_distance_m": working_distance_m,
+        "depth_tolerance": tolerance,
     }
     backend = disparity.describe_for(rig)
-    attrs = {"backend": backend, **stats, **timings}
+    # a capture without a valid disparity (an empty scene) has NaN statistics: stored as null
+    attrs = {
+        "backend": backend,
+        **_json_floats(stats),
+        "search_band": _json_floats(band.to_dict()),
+        **timings,
+    }
     path = arrays.write("disparities", key, {"disparity_px": disp.astype(np.float32)}, attrs=attrs)
     # flash captures leave the dark background invalid, so a low share is normal; almost none
     # means the working distance (search range) or the rig is wrong
@@ -177,11 +208,17 @@ def _disparity(
             "capture": frame_attrs["relpath"],
             "backend": dg.MetadataValue.json(backend),
             **{k: dg.MetadataValue.float(v) for k, v in stats.items()},
+            "band_source": band.source,
             **timings,
             "zarr_group": path,
             "disparity": preview(disp, title="disparity"),
         }
     )
+
+
+def _json_floats(values: dict) -> dict:
+    """``values`` with NaN and infinite floats as ``None`` (JSON has no NaN)."""
+    return {k: None if isinstance(v, float) and not np.isfinite(v) else v for k, v in values.items()}
 
 
 @capture_asset(

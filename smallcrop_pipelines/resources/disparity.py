@@ -90,6 +90,11 @@ class DisparityBackend(dg.ConfigurableResource, ABC):
         ``disparities`` asset records beside each capture's disparity)."""
         return self.describe()
 
+    def depth_tolerance_for(self, depth_tolerance: float | None) -> float:
+        """The band's relative half-width a call with ``depth_tolerance`` searches: that one, or
+        the backend's configured ``depth_tolerance`` (a field of every backend) when ``None``."""
+        return self.depth_tolerance if depth_tolerance is None else float(depth_tolerance)
+
 
 class SgbmDisparity(DisparityBackend):
     """OpenCV semi-global block matching (:func:`~smallcrop_pipelines.stereo.disparity.sgbm_disparity`).

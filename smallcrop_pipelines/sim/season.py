@@ -21,7 +21,7 @@ Per day each fruitlet mesh is the scene's ellipsoid scaled about its stalk end (
 fruit never leaves the space the scene reserved for it; the equatorial diameter scales with
 it and is the truth), the whole plant and tag move by a few mm, each fruit by a little more,
 0–4 extra leaves near the spur are allowed to hide fruit, and a hand-held camera pose is
-drawn at 0.2–0.35 m looking at the cluster with the tag fully in view. Writes
+drawn at 0.2–0.35 m (``distance_m``) looking at the cluster with the tag fully in view. Writes
 ``ROOT/rig.yaml``, ``ROOT/fruitlets/<day>/<capture>/{left.png,right.png,meta.yaml}`` (capture
 names ``c000``… are shuffled per day and carry no cluster identity; no ``pose.txt``: the
 camera is hand-held) and the truth ``TRUTH/fruitlets.csv`` (CONTRACTS.md §5) plus
@@ -49,6 +49,7 @@ from __future__ import annotations
 
 import csv
 import datetime as dt
+import math
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -102,7 +103,10 @@ SLOW_FRACTION = (0.2, 0.35)
 P_ABSCISE = 0.6
 PLANT_MOVE_STD_M = 0.0015
 FRUIT_MOVE_STD_M = 0.0005
+#: The hand-held camera's distance to the cluster, m (drawn per capture; the thesis's).
 DISTANCE_M = (0.2, 0.35)
+#: Distances the simulator accepts for ``distance_m``, m.
+DISTANCE_LIMITS_M = (0.05, 3.0)
 #: Room reserved per fruit: its diameter in the base scene is d_max … RESERVE_SPREAD · d_max
 #: (d_max: the largest diameter any fruit reaches on the season's last day).
 RESERVE_SPREAD = 1.1
@@ -394,10 +398,31 @@ def _day_scene(
 VIEW_CONES_DEG = (20, 35, 50)
 
 
+def hand_held_distance_m(distance_m: Sequence[float]) -> tuple[float, float]:
+    """``distance_m`` checked: two finite numbers ``lo <= hi`` within :data:`DISTANCE_LIMITS_M`.
+
+    Raises:
+        ValueError: naming the setting and the accepted range.
+    """
+    try:
+        lo, hi = (float(v) for v in distance_m)
+    except (TypeError, ValueError):
+        raise ValueError(f"distance_m must be two numbers (near, far) in m (got {distance_m!r})") from None
+    a, b = DISTANCE_LIMITS_M
+    if not (math.isfinite(lo) and math.isfinite(hi) and a <= lo <= hi <= b):
+        raise ValueError(f"distance_m must be near <= far within {a:g}..{b:g} m (got {lo:g}, {hi:g})")
+    return lo, hi
+
+
 def _hand_held_pose(
-    scene: Scene, base_view: np.ndarray, rng: np.random.Generator, max_tries: int = 60
+    scene: Scene,
+    base_view: np.ndarray,
+    rng: np.random.Generator,
+    distance_m: tuple[float, float] = DISTANCE_M,
+    max_tries: int = 60,
 ) -> np.ndarray:
-    """A hand-held ``T_world_camera`` at 0.2–0.35 m looking at the cluster with the tag in view.
+    """A hand-held ``T_world_camera`` at ``distance_m`` (0.2–0.35 m) looking at the cluster with
+    the tag in view.
 
     Viewing directions are drawn within 20° of the plant's ``base_view``; when a day's growth,
     sway or leaves hide the tag from all of ``max_tries`` of them, within 35°, then 50° (as a
@@ -419,7 +444,7 @@ def _hand_held_pose(
             axes = look_at(aim - view, aim, _UP)[:3, :3]
             dx, dy, _ = np.abs(axes.T @ (tag_centre - aim)) + tag_half * 1.45 + 0.004
             needed = max((dx + cam.baseline_m / 2) / (cam.width / 2 / cam.fx), dy / (cam.height / 2 / cam.fy))
-            distance = float(np.clip(max(rng.uniform(*DISTANCE_M), needed), *DISTANCE_M))
+            distance = float(np.clip(max(rng.uniform(*distance_m), needed), *distance_m))
             T = look_at(aim - view * distance, aim, _UP) @ pose(
                 rotation_matrix([0, 0, 1], np.deg2rad(rng.uniform(-15, 15))), np.zeros(3)
             )
@@ -499,7 +524,12 @@ def _rows(
 
 
 def _plants(
-    n_clusters: int, days: Sequence[str | dt.date], seed: int, camera, levels: SeasonLevels = DEFAULT_LEVELS
+    n_clusters: int,
+    days: Sequence[str | dt.date],
+    seed: int,
+    camera,
+    levels: SeasonLevels = DEFAULT_LEVELS,
+    distance_m: tuple[float, float] = DISTANCE_M,
 ) -> tuple[list[dt.date], list[tuple[Scene, list[FruitGrowth], np.ndarray]], np.ndarray]:
     """The season's days, per cluster (base scene, growth models, base view direction), tag ids."""
     if not 1 <= n_clusters <= N_IDS:
@@ -522,7 +552,7 @@ def _plants(
         base = random_plant_scene(
             rng,
             camera=camera,
-            distance_m=DISTANCE_M,
+            distance_m=distance_m,
             n_fruitlets=(2, 6),
             diameter_mm=(d_max, RESERVE_SPREAD * d_max),
             diameter_spread=(1.0, 1.0),
@@ -553,7 +583,13 @@ class SeasonCapture:
     rows: list[list[object]]  # its rows of ``fruitlets.csv``
 
 
-def _captures(plants, day_list: list[dt.date], seed: int, levels: SeasonLevels = DEFAULT_LEVELS):
+def _captures(
+    plants,
+    day_list: list[dt.date],
+    seed: int,
+    levels: SeasonLevels = DEFAULT_LEVELS,
+    distance_m: tuple[float, float] = DISTANCE_M,
+):
     day1 = day_list[0]
     n_clusters = len(plants)
     for di, day in enumerate(day_list):
@@ -563,7 +599,7 @@ def _captures(plants, day_list: list[dt.date], seed: int, levels: SeasonLevels =
             base, growth, base_view = plants[c]
             rng = np.random.default_rng([seed, c, 2, di])
             scene, present = _day_scene(base, growth, day, day1, rng, levels)
-            T = _hand_held_pose(scene, base_view, rng)
+            T = _hand_held_pose(scene, base_view, rng, distance_m)
             render_seed = int(np.random.SeedSequence([seed, c, 3, di]).generate_state(1)[0])
             ambient = float(np.random.default_rng([seed, c, 9, di]).uniform(*AMBIENT))
             view = Renderer(scene, ambient=ambient).render(T, np.random.default_rng(render_seed))
@@ -582,12 +618,14 @@ def iter_fruitlet_season(
     levels: SeasonLevels = DEFAULT_LEVELS,
     fx: float | None = None,
     baseline_m: float = DEFAULT_BASELINE_M,
+    distance_m: tuple[float, float] = DISTANCE_M,
 ) -> Iterator[SeasonCapture]:
     """The captures :func:`simulate_fruitlet_season` writes (same arguments and seed -> same
     captures), with their scenes and rendered views (masks, labels) for tests and evaluation."""
     camera = default_camera(width, height, fx=fx, baseline_m=baseline_m)
-    day_list, plants, _ = _plants(n_clusters, days, seed, camera, levels)
-    yield from _captures(plants, day_list, seed, levels)
+    distance_m = hand_held_distance_m(distance_m)
+    day_list, plants, _ = _plants(n_clusters, days, seed, camera, levels, distance_m)
+    yield from _captures(plants, day_list, seed, levels, distance_m)
 
 
 def simulate_fruitlet_season(
@@ -603,6 +641,7 @@ def simulate_fruitlet_season(
     encoding: str | float = "linear",
     fx: float | None = None,
     baseline_m: float = DEFAULT_BASELINE_M,
+    distance_m: tuple[float, float] = DISTANCE_M,
 ) -> list[Path]:
     """Write a simulated fruitlet season (see the module docstring) and its truth.
 
@@ -616,7 +655,9 @@ def simulate_fruitlet_season(
         fx, baseline_m: another lens (focal length, px) and rig (m) than the default camera's
             (:func:`~smallcrop_pipelines.sim.generate.default_camera`); the plants are drawn
             the same way, the hand-held camera steps back where a narrower lens needs it to keep
-            the tag in view (within 0.2–0.35 m).
+            the tag in view (within ``distance_m``).
+        distance_m: range (m) of the hand-held camera's distance to the cluster, drawn per
+            capture (default 0.2–0.35 m, the thesis's); 0.05..3 m.
         levels: wind, falls and occlusion (:class:`SeasonLevels`; default: the simulator's).
         encoding: how the images are stored (``rig.yaml``'s ``encoding``): ``"linear"`` (the
             renderer's values, proportional to the light), or ``"srgb"`` / a γ, the renderer's
@@ -632,13 +673,14 @@ def simulate_fruitlet_season(
         raise ValueError(f"truth_dir {truth_dir} must lie outside the capture root {root} (and vice versa)")
     encoding = normalise_encoding(encoding)
     camera = default_camera(width, height, fx=fx, baseline_m=baseline_m)
-    day_list, plants, tag_ids = _plants(n_clusters, days, seed, camera, levels)
+    distance_m = hand_held_distance_m(distance_m)
+    day_list, plants, tag_ids = _plants(n_clusters, days, seed, camera, levels, distance_m)
     root.mkdir(parents=True, exist_ok=True)
     truth_dir.mkdir(parents=True, exist_ok=True)
     save_rig(replace(camera.rig, encoding=encoding), root / "rig.yaml")
     folders: list[Path] = []
     rows: list[list[object]] = []
-    for cap in _captures(plants, day_list, seed, levels):
+    for cap in _captures(plants, day_list, seed, levels, distance_m):
         folder = root / "fruitlets" / cap.day / cap.capture
         folder.mkdir(parents=True, exist_ok=True)
         write_image(folder / "left.png", encoded_rgb(cap.view.left, encoding))

@@ -21,6 +21,7 @@ No Dagster here: the resource :mod:`smallcrop_pipelines.resources.disparity` wra
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -177,6 +178,116 @@ def auto_downscale(rig: StereoRig) -> int:
     field of view. (720×540 fruitlet seasons matched at half resolution, 360 px wide, lost target
     recall: seeds 1101, 2202, 3303 86.7 → 90.7 % at full resolution; BENCHMARKS.md, *Other rigs*.)"""
     return max(1, int(round(rig.width / MATCHED_WIDTH_PX)))
+
+
+# --------------------------------------------------------------------------- the scene's band
+
+#: ORB features per image of the sparse probe (:func:`scene_depths_m`).
+PROBE_FEATURES = 2000
+#: A sparse match's rows may differ by this many px of the probed image (the pair is rectified,
+#: so a true match lies on one row; ORB's keypoints are located to about a pixel).
+PROBE_ROW_TOLERANCE_PX = 1.5
+#: Fewer sparse matches than this say nothing about the scene's depth: the configured band stands.
+PROBE_MIN_MATCHES = 30
+#: The scene's subject is taken at this quantile of the sparse matches' depths: the camera is
+#: aimed at it and what lies behind it (a backdrop, the canopy) is farther, so the nearer part of
+#: the matches is the subject (a fruitlet capture whose backdrop is 10–25 cm behind the cluster
+#: has half or more of its matches on the backdrop; leaves in front of the cluster are few).
+SUBJECT_QUANTILE = 0.25
+#: Relative depth extent of the subject about its depth: a cluster's fruit and tag lie within
+#: ±3 cm of each other at 0.3 m. The configured band stands while it holds the subject's depth
+#: ± this much.
+SUBJECT_DEPTH_SPREAD = 0.1
+
+
+def scene_depths_m(left: np.ndarray, right: np.ndarray, rig: StereoRig, downscale: int = 1) -> np.ndarray:
+    """Depths (m) of sparse ORB matches between a rectified pair: a cheap look at where the scene is.
+
+    Features of both images (at ``1/downscale``, ``cv2.INTER_AREA``) are matched by Hamming
+    distance with a cross check; a match counts when its rows agree within
+    :data:`PROBE_ROW_TOLERANCE_PX` and its disparity puts it in front of the camera. About 20 ms
+    for a 1440×1080 pair at ``downscale=2``; a textureless pair gives few or none.
+
+    Returns:
+        (N,) float64 depths in metres, in no particular order.
+    """
+    gl, gr = _grey(_check_image("left", left)), _grey(_check_image("right", right))
+    k = _check_int("downscale", downscale, minimum=1)
+    if k > 1:
+        size = (max(1, gl.shape[1] // k), max(1, gl.shape[0] // k))
+        gl = cv2.resize(gl, size, interpolation=cv2.INTER_AREA)
+        gr = cv2.resize(gr, size, interpolation=cv2.INTER_AREA)
+    orb = cv2.ORB_create(PROBE_FEATURES)
+    kl, dl = orb.detectAndCompute(gl, None)
+    kr, dr = orb.detectAndCompute(gr, None)
+    if dl is None or dr is None or not len(kl) or not len(kr):
+        return np.zeros(0)
+    matches = cv2.BFMatcher(cv2.NORM_HAMMING, crossCheck=True).match(dl, dr)
+    if not matches:
+        return np.zeros(0)
+    pl = np.array([kl[m.queryIdx].pt for m in matches], dtype=np.float64)
+    pr = np.array([kr[m.trainIdx].pt for m in matches], dtype=np.float64)
+    scale = rig.width / gl.shape[1]
+    shifted = (pl[:, 0] - pr[:, 0]) * scale + rig.doffs_px  # fx * baseline / Z
+    keep = (np.abs(pl[:, 1] - pr[:, 1]) <= PROBE_ROW_TOLERANCE_PX) & (shifted > 0)
+    return rig.fx * rig.baseline_m / shifted[keep]
+
+
+@dataclass(frozen=True)
+class SearchBand:
+    """The depth band a pair's disparity is searched over, and why (:func:`search_band`)."""
+
+    working_distance_m: float
+    depth_tolerance: float
+    #: ``"configured"``: the section's band; ``"scene"``: re-centred on the scene's subject.
+    source: str
+    #: Sparse matches found (:func:`scene_depths_m`).
+    matches: int
+    #: The subject's depth (:data:`SUBJECT_QUANTILE` of the matches' depths), m; NaN below
+    #: :data:`PROBE_MIN_MATCHES` matches.
+    subject_depth_m: float
+
+    def to_dict(self) -> dict[str, float | int | str]:
+        return {k: getattr(self, k) for k in self.__dataclass_fields__}
+
+
+def search_band(
+    left: np.ndarray,
+    right: np.ndarray,
+    rig: StereoRig,
+    working_distance_m: float,
+    depth_tolerance: float = DEPTH_TOLERANCE,
+    downscale: int = 1,
+) -> SearchBand:
+    """The configured band, unless the pair's subject lies outside it or at its edge.
+
+    A section's band (:func:`depth_range_m` of its working distance) is an expectation about how
+    far the camera is held; a capture taken from farther or nearer would otherwise get no valid
+    disparity on its subject (a fruitlet season at 0.4–0.55 m against the default 0.16–0.37 m:
+    target recall 52 %). So the scene is looked at first, by sparse matches
+    (:func:`scene_depths_m`), and its subject's depth ``s`` taken at their
+    :data:`SUBJECT_QUANTILE`. While the band holds ``s (1 ± SUBJECT_DEPTH_SPREAD)``, or there are
+    fewer than :data:`PROBE_MIN_MATCHES` matches to judge by, the band stands (the capture is
+    matched exactly as configured); otherwise the band is centred on ``s`` with the same
+    relative tolerance.
+    """
+    near, far = depth_range_m(working_distance_m, depth_tolerance)
+    depths = scene_depths_m(left, right, rig, downscale)
+    if depths.size < PROBE_MIN_MATCHES:
+        subject = float("nan")
+        recentre = False
+    else:
+        subject = float(np.quantile(depths, SUBJECT_QUANTILE))
+        recentre = not (
+            near <= subject * (1 - SUBJECT_DEPTH_SPREAD) and subject * (1 + SUBJECT_DEPTH_SPREAD) <= far
+        )
+    return SearchBand(
+        working_distance_m=subject if recentre else float(working_distance_m),
+        depth_tolerance=float(depth_tolerance),
+        source="scene" if recentre else "configured",
+        matches=int(depths.size),
+        subject_depth_m=subject,
+    )
 
 
 # --------------------------------------------------------------------------- matching

@@ -6,6 +6,7 @@ import shutil
 
 import dagster as dg
 import numpy as np
+import pandas as pd
 import pytest
 import yaml
 
@@ -211,3 +212,45 @@ def test_unrectified_rig_is_rectified_by_the_pipeline(capture_root, tmp_path):
     key = discover_captures(root)[0][0].key
     assert arrays.attrs("rectified_frames", key)["rectified_by_pipeline"] is True
     assert tables.read("stereo_frames").loc[0, "median_depth_m"] == pytest.approx(0.30, rel=0.01)
+
+
+@pytest.mark.parametrize("follow_scene", [True, False])
+def test_a_capture_held_farther_than_its_section_band_is_searched_where_it_is(tmp_path, follow_scene):
+    # a fruitlet capture at 0.55 m, beyond the fruitlet band (0.16–0.37 m): the probe finds the
+    # subject and the disparities are searched around it; with follow_scene off the band stands
+    # and the plane has no valid disparity (what a capture held that far got before)
+    root = tmp_path / "captures"
+    root.mkdir()
+    (root / "rig.yaml").write_text(yaml.safe_dump(TINY_RIG), encoding="utf-8")
+    write_plane_capture(root / "fruitlets" / "2024-05-01" / "far", 0.55, seed=4)
+    out = tmp_path / "out"
+    instance = open_instance(out)
+    ref = discover_captures(root)[0][0]
+    instance.add_dynamic_partitions(CAPTURES.name, [ref.key])
+    config = {"ops": {"disparities": {"config": {"follow_scene": follow_scene}}}, **QUIET}
+    result = dg.materialize(
+        [rectified_frames, disparities, stereo_frames],
+        resources=build_resources(root, out),
+        instance=instance,
+        partition_key=ref.key,
+        run_config=config,
+    )
+    assert result.success
+    arrays, tables = stores(out)
+    disp = arrays.read_array("disparities", ref.key, "disparity_px")
+    attrs = arrays.attrs("disparities", ref.key)
+    row = tables.read("stereo_frames").iloc[0]
+    band = attrs["search_band"]
+    if follow_scene:
+        assert band["source"] == "scene" and band["subject_depth_m"] == pytest.approx(0.55, rel=0.03)
+        assert attrs["working_distance_m"] == band["working_distance_m"]
+        assert np.isfinite(disp).mean() > 0.5
+        assert attrs["median_depth_m"] == pytest.approx(0.55, rel=0.01)
+    else:
+        assert band["source"] == "configured" and attrs["working_distance_m"] == 0.265
+        # no valid disparity at all: its statistics are stored as null (JSON has no NaN)
+        assert not np.isfinite(disp).any()
+        assert attrs["median_depth_m"] is None and attrs["min_disparity_px"] is None
+        assert pd.isna(row["median_depth_m"]) and row["valid_fraction"] == 0
+    if follow_scene:
+        assert row["median_depth_m"] == pytest.approx(0.55, rel=0.01)

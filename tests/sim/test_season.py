@@ -21,6 +21,7 @@ from smallcrop_pipelines.sim.render import Renderer
 from smallcrop_pipelines.sim.scene import Scene
 from smallcrop_pipelines.sim.season import (
     FRUITLET_TRUTH_COLUMNS,
+    hand_held_distance_m,
     iter_fruitlet_season,
     simulate_fruitlet_season,
 )
@@ -281,6 +282,27 @@ def test_another_camera(tmp_path):
     for cap in iter_fruitlet_season(**kw):
         assert cap.view.rig.fx == 800.0 and cap.view.rig.baseline_m == 0.1
         assert (cap.view.kind_mask == 6).sum() > 0  # the tag
+
+
+def test_another_distance():
+    """The hand-held camera held farther (``distance_m``): every capture's camera lies in the range
+    (the tag kept in view), the plants are the same; a range outside the limits is refused."""
+    kw = {**KW, "n_clusters": 2, "days": DAYS[:2]}
+    near = list(iter_fruitlet_season(**kw))
+    far = list(iter_fruitlet_season(**kw, distance_m=(0.45, 0.5)))
+    for a, b in zip(near, far, strict=True):
+        T = b.view.T_world_camera
+        mid = T[:3, 3] + T[:3, 0] * b.scene.camera.baseline_m / 2
+        target = np.mean([o.centre_m for o in b.scene.fruitlets if o.target], axis=0)
+        assert 0.44 <= np.linalg.norm(target - mid) <= 0.52
+        assert (b.view.kind_mask == 6).sum() > 0  # the tag
+        assert [o.diameter_mm for o in a.scene.fruitlets] == [o.diameter_mm for o in b.scene.fruitlets]
+    assert hand_held_distance_m([0.3, 0.3]) == (0.3, 0.3)
+    for bad in ((0.4, 0.3), (0.01, 0.3), (0.3, 5.0), (0.3,), "far", (0.2, float("nan"))):
+        with pytest.raises(ValueError, match="distance_m must be"):
+            hand_held_distance_m(bad)
+    with pytest.raises(ValueError, match="distance_m must be"):
+        next(iter_fruitlet_season(**kw, distance_m=(0.5, 0.4)))
 
 
 def _albedo_features(objs) -> np.ndarray:

@@ -13,13 +13,18 @@ import pytest
 from smallcrop_pipelines.capture.rig import StereoRig
 from smallcrop_pipelines.stereo import disparity as disparity_module
 from smallcrop_pipelines.stereo.disparity import (
+    FRUITLET_DEPTH_TOLERANCE,
+    FRUITLET_WORKING_DISTANCE_M,
     MIN_TEXTURE_SNR,
+    PROBE_MIN_MATCHES,
     TEXTURE_FLOOR_DN,
     depth_range_m,
     disparity_range_px,
     estimate_noise_dn,
     local_std_dn,
     matched_noise_dn,
+    scene_depths_m,
+    search_band,
     sgbm_disparity,
     texture_window_px,
     working_range_px,
@@ -364,3 +369,72 @@ class TestTextureFilter:
 
         default = inspect.signature(sgbm_disparity).parameters["min_texture_snr"].default
         assert default == MIN_TEXTURE_SNR == 2.0 and TEXTURE_FLOOR_DN == 1.0
+
+
+class TestSearchBand:
+    """The scene's subject from sparse matches, and the band re-centred only when it lies outside."""
+
+    BAND = (FRUITLET_WORKING_DISTANCE_M, FRUITLET_DEPTH_TOLERANCE)  # 0.159–0.371 m
+
+    @pytest.mark.parametrize("z", [0.22, 0.3, 0.5])
+    def test_sparse_depths_of_a_plane(self, z):
+        left, right, _ = plane_pair(SMALL, z, seed=3)
+        depths = scene_depths_m(left, right, SMALL)
+        assert depths.size >= PROBE_MIN_MATCHES
+        assert np.median(depths) == pytest.approx(z, rel=0.01)
+        assert np.mean(np.abs(depths / z - 1) < 0.03) > 0.9
+
+    def test_subject_inside_the_band_keeps_it(self):
+        left, right, _ = plane_pair(SMALL, 0.26, seed=4)
+        band = search_band(left, right, SMALL, *self.BAND)
+        assert band.source == "configured" and band.working_distance_m == FRUITLET_WORKING_DISTANCE_M
+        assert band.subject_depth_m == pytest.approx(0.26, rel=0.02)
+        assert band.depth_tolerance == FRUITLET_DEPTH_TOLERANCE and band.matches >= PROBE_MIN_MATCHES
+
+    @pytest.mark.parametrize("z", [0.5, 0.35, 0.16])  # beyond, at the far edge, at the near edge
+    def test_subject_outside_or_at_the_edge_recentres(self, z):
+        left, right, _ = plane_pair(SMALL, z, seed=5)
+        band = search_band(left, right, SMALL, *self.BAND)
+        assert band.source == "scene"
+        assert band.working_distance_m == pytest.approx(z, rel=0.02)
+        lo, num = working_range_px(SMALL, band.working_distance_m, band.depth_tolerance)
+        assert lo < SMALL.disparity_px(z) < lo + num - 1
+        disp = sgbm_disparity(left, right, min_disparity_px=lo, num_disparities=num, downscale=1)
+        assert np.nanmedian(depth_from_disparity(disp, SMALL)) == pytest.approx(z, rel=0.01)
+
+    def test_a_backdrop_behind_the_subject_does_not_move_the_band(self):
+        # the right 30 % of the left image a subject at 0.28 m, the rest a backdrop at 0.55 m
+        # (in the right image the subject hides the backdrop from its left edge's match on):
+        # most matches lie outside the band, but the subject (the nearer matches) inside
+        near_l, near_r, _ = plane_pair(SMALL, 0.28, seed=6)
+        far_l, far_r, _ = plane_pair(SMALL, 0.55, seed=7)
+        cut = int(0.7 * SMALL.width)
+        edge = cut - int(SMALL.disparity_px(0.28))
+        left = np.concatenate([far_l[:, :cut], near_l[:, cut:]], axis=1)
+        right = np.concatenate([far_r[:, :edge], near_r[:, edge:]], axis=1)
+        depths = scene_depths_m(left, right, SMALL)
+        assert np.mean(depths > 0.45) > 0.5
+        band = search_band(left, right, SMALL, *self.BAND)
+        assert band.source == "configured"
+        assert band.subject_depth_m == pytest.approx(0.28, rel=0.03)
+
+    def test_too_few_matches_keep_the_band(self):
+        flat = np.full((SMALL.height, SMALL.width, 3), 90, np.uint8)
+        band = search_band(flat, flat, SMALL, *self.BAND)
+        assert band.source == "configured" and band.working_distance_m == FRUITLET_WORKING_DISTANCE_M
+        assert band.matches < PROBE_MIN_MATCHES and math.isnan(band.subject_depth_m)
+        assert set(band.to_dict()) == {
+            "working_distance_m",
+            "depth_tolerance",
+            "source",
+            "matches",
+            "subject_depth_m",
+        }
+
+    def test_downscaled_probe_and_bad_input(self):
+        left, right, _ = plane_pair(SMALL, 0.5, seed=8)
+        assert np.median(scene_depths_m(left, right, SMALL, downscale=2)) == pytest.approx(0.5, rel=0.02)
+        with pytest.raises(ValueError, match="downscale"):
+            scene_depths_m(left, right, SMALL, downscale=0)
+        with pytest.raises(ValueError, match="left"):
+            scene_depths_m(left.astype(np.float32), right, SMALL)
