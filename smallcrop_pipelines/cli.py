@@ -81,6 +81,12 @@ def _parser() -> argparse.ArgumentParser:
                 default=None,
                 help="range of the hand-held camera's distance to the cluster, m (default 0.2 0.35)",
             )
+            p.add_argument(
+                "--captures-per-cluster",
+                type=int,
+                default=1,
+                help="captures of each cluster per day, each from its own pose (default 1)",
+            )
         else:
             p.add_argument("--frames", type=int, default=None)
     scene = sim_sub.add_parser("scene", help="a random plant scene (scene.yaml + meshes)")
@@ -375,7 +381,7 @@ def _season_days(text: str | None, command: str) -> list:
 def cmd_simulate_fruitlets(args: argparse.Namespace) -> int:
     from smallcrop_pipelines.capture.rig import normalise_encoding
     from smallcrop_pipelines.sim.generate import default_camera
-    from smallcrop_pipelines.sim.season import hand_held_distance_m, simulate_fruitlet_season
+    from smallcrop_pipelines.sim.season import MAX_PER_CLUSTER, hand_held_distance_m, simulate_fruitlet_season
 
     days = _season_days(args.days, "simulate fruitlets")
     clusters = 4 if args.clusters is None else args.clusters
@@ -390,6 +396,10 @@ def cmd_simulate_fruitlets(args: argparse.Namespace) -> int:
         default_camera(args.width, args.height, fx=args.fx, baseline_m=args.baseline_m)
         if distance:
             hand_held_distance_m(distance["distance_m"])
+        if not 1 <= args.captures_per_cluster <= MAX_PER_CLUSTER:
+            raise ValueError(
+                f"--captures-per-cluster must be 1..{MAX_PER_CLUSTER} (got {args.captures_per_cluster})"
+            )
     except ValueError as exc:
         print(f"smallcrop: simulate fruitlets: {exc}", file=sys.stderr)
         return 2
@@ -405,6 +415,7 @@ def cmd_simulate_fruitlets(args: argparse.Namespace) -> int:
         fx=args.fx,
         baseline_m=args.baseline_m,
         **distance,
+        captures_per_cluster=args.captures_per_cluster,
     )
     print(
         f"wrote {len(written)} capture(s) of {clusters} cluster(s) over {len(days)} day(s) under {args.out} "

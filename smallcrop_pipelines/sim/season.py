@@ -107,6 +107,8 @@ FRUIT_MOVE_STD_M = 0.0005
 DISTANCE_M = (0.2, 0.35)
 #: Distances the simulator accepts for ``distance_m``, m.
 DISTANCE_LIMITS_M = (0.05, 3.0)
+#: Most captures of one cluster per day the simulator writes (``captures_per_cluster``).
+MAX_PER_CLUSTER = 8
 #: Room reserved per fruit: its diameter in the base scene is d_max … RESERVE_SPREAD · d_max
 #: (d_max: the largest diameter any fruit reaches on the season's last day).
 RESERVE_SPREAD = 1.1
@@ -589,23 +591,51 @@ def _captures(
     seed: int,
     levels: SeasonLevels = DEFAULT_LEVELS,
     distance_m: tuple[float, float] = DISTANCE_M,
+    per_cluster: int = 1,
 ):
     day1 = day_list[0]
     n_clusters = len(plants)
     for di, day in enumerate(day_list):
-        order = np.random.default_rng([seed, 4, di]).permutation(n_clusters)  # capture k -> cluster
+        # capture k -> slot (cluster, view): slot s is cluster s // per_cluster, its view s % per_cluster
+        order = np.random.default_rng([seed, 4, di]).permutation(n_clusters * per_cluster)
         day_text = day.isoformat()
-        for k, c in enumerate(order.tolist()):
+        scenes: dict[int, tuple] = {}
+        views_left: dict[int, int] = {}
+        for k, slot in enumerate(order.tolist()):
+            c, j = divmod(slot, per_cluster)
             base, growth, base_view = plants[c]
-            rng = np.random.default_rng([seed, c, 2, di])
-            scene, present = _day_scene(base, growth, day, day1, rng, levels)
-            T = _hand_held_pose(scene, base_view, rng, distance_m)
-            render_seed = int(np.random.SeedSequence([seed, c, 3, di]).generate_state(1)[0])
-            ambient = float(np.random.default_rng([seed, c, 9, di]).uniform(*AMBIENT))
+            if c not in scenes:  # the cluster's scene of the day, and its first view's pose
+                rng = np.random.default_rng([seed, c, 2, di])
+                scene, present = _day_scene(base, growth, day, day1, rng, levels)
+                scenes[c] = (scene, present, _hand_held_pose(scene, base_view, rng, distance_m))
+            scene, present, first = scenes[c]
+            views_left[c] = views_left.get(c, per_cluster) - 1
+            if not views_left[c]:  # its last view: the scene is not kept for the rest of the day
+                del scenes[c]
+            # the first view draws what a season of one capture per cluster draws; the others
+            # (another step, another angle, minutes later: the same scene) their own streams
+            stream = [seed, c] if j == 0 else [seed, c, 10 + j]
+            T = (
+                first
+                if j == 0
+                else _hand_held_pose(scene, base_view, np.random.default_rng([*stream, 2, di]), distance_m)
+            )
+            render_seed = int(np.random.SeedSequence([*stream, 3, di]).generate_state(1)[0])
+            ambient = float(np.random.default_rng([*stream, 9, di]).uniform(*AMBIENT))
             view = Renderer(scene, ambient=ambient).render(T, np.random.default_rng(render_seed))
             name = f"c{k:03d}"
             ids = {g.fruit_id: oid for oid, g in present.items()}
             yield SeasonCapture(day_text, name, scene, view, ids, _rows(scene, view, present, day_text, name))
+
+
+def _per_cluster(value: object) -> int:
+    if (
+        isinstance(value, bool)
+        or not isinstance(value, int | np.integer)
+        or not 1 <= value <= MAX_PER_CLUSTER
+    ):
+        raise ValueError(f"captures_per_cluster must be an integer in 1..{MAX_PER_CLUSTER} (got {value!r})")
+    return int(value)
 
 
 def iter_fruitlet_season(
@@ -619,13 +649,15 @@ def iter_fruitlet_season(
     fx: float | None = None,
     baseline_m: float = DEFAULT_BASELINE_M,
     distance_m: tuple[float, float] = DISTANCE_M,
+    captures_per_cluster: int = 1,
 ) -> Iterator[SeasonCapture]:
     """The captures :func:`simulate_fruitlet_season` writes (same arguments and seed -> same
     captures), with their scenes and rendered views (masks, labels) for tests and evaluation."""
     camera = default_camera(width, height, fx=fx, baseline_m=baseline_m)
     distance_m = hand_held_distance_m(distance_m)
+    per_cluster = _per_cluster(captures_per_cluster)
     day_list, plants, _ = _plants(n_clusters, days, seed, camera, levels, distance_m)
-    yield from _captures(plants, day_list, seed, levels, distance_m)
+    yield from _captures(plants, day_list, seed, levels, distance_m, per_cluster)
 
 
 def simulate_fruitlet_season(
@@ -642,13 +674,15 @@ def simulate_fruitlet_season(
     fx: float | None = None,
     baseline_m: float = DEFAULT_BASELINE_M,
     distance_m: tuple[float, float] = DISTANCE_M,
+    captures_per_cluster: int = 1,
 ) -> list[Path]:
     """Write a simulated fruitlet season (see the module docstring) and its truth.
 
     Args:
         root: the capture root (created; must lie outside ``truth_dir`` and vice versa).
         truth_dir: where ``fruitlets.csv`` and ``fruitlet_growth.csv`` go.
-        n_clusters: clusters (1..587), each with its own tag id; one capture per cluster per day.
+        n_clusters: clusters (1..587), each with its own tag id; ``captures_per_cluster`` captures
+            (default one) per cluster per day.
         days: capture days (dates or ``YYYY-MM-DD``; sorted, duplicates dropped); the first is day 1.
         seed: same seed -> byte-identical files.
         width, height: image size in px (``fx`` scales with ``width`` unless given).
@@ -658,6 +692,10 @@ def simulate_fruitlet_season(
             the tag in view (within ``distance_m``).
         distance_m: range (m) of the hand-held camera's distance to the cluster, drawn per
             capture (default 0.2–0.35 m, the thesis's); 0.05..3 m.
+        captures_per_cluster: captures of each cluster per day (1..8; CONTRACTS.md §3 allows
+            several), each from its own hand-held pose, of the same scene; with 1 (the default)
+            the season is the one it always was, and with more its first capture of each cluster
+            and day is that season's capture (under another name: names are shuffled per day).
         levels: wind, falls and occlusion (:class:`SeasonLevels`; default: the simulator's).
         encoding: how the images are stored (``rig.yaml``'s ``encoding``): ``"linear"`` (the
             renderer's values, proportional to the light), or ``"srgb"`` / a γ, the renderer's
@@ -674,13 +712,14 @@ def simulate_fruitlet_season(
     encoding = normalise_encoding(encoding)
     camera = default_camera(width, height, fx=fx, baseline_m=baseline_m)
     distance_m = hand_held_distance_m(distance_m)
+    per_cluster = _per_cluster(captures_per_cluster)
     day_list, plants, tag_ids = _plants(n_clusters, days, seed, camera, levels, distance_m)
     root.mkdir(parents=True, exist_ok=True)
     truth_dir.mkdir(parents=True, exist_ok=True)
     save_rig(replace(camera.rig, encoding=encoding), root / "rig.yaml")
     folders: list[Path] = []
     rows: list[list[object]] = []
-    for cap in _captures(plants, day_list, seed, levels, distance_m):
+    for cap in _captures(plants, day_list, seed, levels, distance_m, per_cluster):
         folder = root / "fruitlets" / cap.day / cap.capture
         folder.mkdir(parents=True, exist_ok=True)
         write_image(folder / "left.png", encoded_rgb(cap.view.left, encoding))

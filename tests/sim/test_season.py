@@ -305,6 +305,35 @@ def test_another_distance():
         next(iter_fruitlet_season(**kw, distance_m=(0.5, 0.4)))
 
 
+def test_several_captures_per_cluster():
+    """Two captures of each cluster per day: each from its own pose of the same scene, the first
+    of each the one-capture season's capture (names shuffled), every capture with its truth."""
+    kw = {**KW, "n_clusters": 2, "days": DAYS[:2]}
+    one = list(iter_fruitlet_season(**kw))
+    two = list(iter_fruitlet_season(**kw, captures_per_cluster=2))
+    assert len(two) == 2 * len(one)
+    for day in {c.day for c in one}:
+        assert sorted(c.capture for c in two if c.day == day) == [f"c{k:03d}" for k in range(4)]
+    by_tag_day = defaultdict(list)
+    for cap in two:
+        by_tag_day[(cap.scene.tags[0].tag_id, cap.day)].append(cap)
+        assert {r[1] for r in cap.rows} == {cap.capture} and cap.rows
+    assert sorted(len(v) for v in by_tag_day.values()) == [2] * len(one)
+    for cap in one:
+        a, b = by_tag_day[(cap.scene.tags[0].tag_id, cap.day)]
+        assert not np.allclose(a.view.T_world_camera, b.view.T_world_camera, atol=1e-3)
+        # the same scene: the same fruit, sizes and positions
+        assert [o.centre_m.tolist() for o in a.scene.fruitlets] == [
+            o.centre_m.tolist() for o in b.scene.fruitlets
+        ]
+        firsts = [c for c in (a, b) if np.array_equal(c.view.left, cap.view.left)]
+        assert len(firsts) == 1 and np.array_equal(firsts[0].view.right, cap.view.right)
+        assert [r[2:] for r in firsts[0].rows] == [r[2:] for r in cap.rows]
+    for bad in (0, 9, 1.5, True):
+        with pytest.raises(ValueError, match="captures_per_cluster must be"):
+            next(iter_fruitlet_season(**kw, captures_per_cluster=bad))
+
+
 def _albedo_features(objs) -> np.ndarray:
     """(N, 7) per object: HSV of its mean vertex colour (OpenCV: hue in degrees), excess green, RGB."""
     rgb = np.array([o.mesh.colors.mean(axis=0) for o in objs], dtype=np.float32) / 255.0
