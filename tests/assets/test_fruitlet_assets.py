@@ -282,3 +282,36 @@ def test_each_segmented_capture_says_how_finely_its_cluster_is_imaged(season):
             assert 875.0 / 400 <= meta["cluster_px_per_mm"] <= 875.0 / 200, capture
         elif "notag" in capture:
             assert "cluster_px_per_mm" not in meta
+
+
+def test_two_captures_of_a_cluster_on_one_day_share_its_tracks_and_average_its_sizes(tmp_path):
+    """CONTRACTS.md §3 allows several captures of a cluster per day: a fruit seen in both of a
+    day's captures gets one track, and the growth tables take the mean of its sizes that day."""
+    from smallcrop_pipelines.evaluation.fruitlets import load_truth, match_detections
+
+    root, truth_dir = tmp_path / "captures", tmp_path / "truth"
+    simulate_fruitlet_season(
+        root, truth_dir, n_clusters=2, days=DAYS, seed=5, width=720, height=540, captures_per_cluster=2
+    )
+    summary, result = run_fruitlets(root, tmp_path / "out", progress=lambda _: None)
+    assert result.success and not summary.failed and len(summary.succeeded) == 8
+    store = TableStore(tmp_path / "out" / "smallcrop.duckdb")
+    sizes, tracks = store.read("fruitlet_sizes"), store.read("fruitlet_tracks")
+    truth, _ = load_truth(truth_dir)
+    matched = match_detections(sizes, truth, baseline_m=0.06)
+    matched = matched[matched["detection_id"].notna() & matched["fruit_id"].notna()]
+    matched = matched.assign(day=matched["day"].astype(str), detection_id=matched["detection_id"].astype(int))
+    tr = tracks.assign(day=tracks["day"].astype(str).str[:10])
+    m = matched.merge(tr, on=["day", "capture", "detection_id"], how="inner")
+    same_day = m.groupby(["fruit_id", "day"])["track_id"].agg(["size", "nunique"])
+    both = same_day[same_day["size"] == 2]
+    assert len(both) >= 6  # fruit found in both captures of a day
+    assert (both["nunique"] == 1).mean() >= 0.8  # ... are one track
+    growth = store.read("fruitlet_growth", where={"source": "vision"})
+    assert not growth.duplicated(["track_id", "start_day", "end_day"]).any()
+    s = sizes.merge(tracks, on=["day", "capture", "detection_id"])
+    s = s[np.isfinite(s["diameter_mm"].astype(float))]
+    for row in growth.head(10).itertuples():
+        mine = s[(s["track_id"] == row.track_id) & (s["day"].astype(str).str[:10] == str(row.start_day)[:10])]
+        assert row.start_mm == pytest.approx(mine["diameter_mm"].astype(float).mean(), abs=1e-6)
+    assert (s.groupby(["track_id", s["day"].astype(str)])["capture"].nunique() == 2).any()
