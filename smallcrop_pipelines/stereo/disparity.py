@@ -269,7 +269,9 @@ def search_band(
     :data:`SUBJECT_QUANTILE`. While the band holds ``s (1 ± SUBJECT_DEPTH_SPREAD)``, or there are
     fewer than :data:`PROBE_MIN_MATCHES` matches to judge by, the band stands (the capture is
     matched exactly as configured); otherwise the band is centred on ``s`` with the same
-    relative tolerance.
+    relative tolerance — or, for a subject so near that the band's near end would lie where both
+    cameras no longer see a point inside the image (its disparity the image width), the band
+    that starts there.
     """
     near, far = depth_range_m(working_distance_m, depth_tolerance)
     depths = scene_depths_m(left, right, rig, downscale)
@@ -281,8 +283,11 @@ def search_band(
         recentre = not (
             near <= subject * (1 - SUBJECT_DEPTH_SPREAD) and subject * (1 + SUBJECT_DEPTH_SPREAD) <= far
         )
+    if recentre:
+        nearest = rig.depth_m(rig.width - 2.0)  # the nearest depth matchable inside the image
+        working = max(subject, nearest / (1 - depth_tolerance))
     return SearchBand(
-        working_distance_m=subject if recentre else float(working_distance_m),
+        working_distance_m=working if recentre else float(working_distance_m),
         depth_tolerance=float(depth_tolerance),
         source="scene" if recentre else "configured",
         matches=int(depths.size),

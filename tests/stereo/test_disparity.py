@@ -402,6 +402,18 @@ class TestSearchBand:
         disp = sgbm_disparity(left, right, min_disparity_px=lo, num_disparities=num, downscale=1)
         assert np.nanmedian(depth_from_disparity(disp, SMALL)) == pytest.approx(z, rel=0.01)
 
+    @pytest.mark.parametrize("z", [0.1, 0.12])
+    def test_a_subject_too_near_for_a_centred_band_gets_the_nearest_one(self, z):
+        # centred on 0.1 m, the band would start at 0.06 m, a disparity of 594 px in a 480 px
+        # image: it starts at the nearest depth matchable in the image instead, and holds z
+        left, right, _ = plane_pair(SMALL, z, seed=9)
+        band = search_band(left, right, SMALL, *self.BAND)
+        assert band.source == "scene" and band.subject_depth_m == pytest.approx(z, rel=0.02)
+        lo, num = working_range_px(SMALL, band.working_distance_m, band.depth_tolerance)
+        assert lo < SMALL.disparity_px(z) < lo + num - 1
+        disp = sgbm_disparity(left, right, min_disparity_px=lo, num_disparities=num, downscale=1)
+        assert np.nanmedian(depth_from_disparity(disp, SMALL)) == pytest.approx(z, rel=0.01)
+
     def test_a_backdrop_behind_the_subject_does_not_move_the_band(self):
         # the right 30 % of the left image a subject at 0.28 m, the rest a backdrop at 0.55 m
         # (in the right image the subject hides the backdrop from its left edge's match on):
