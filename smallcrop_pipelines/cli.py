@@ -381,7 +381,11 @@ def _season_days(text: str | None, command: str) -> list:
 def cmd_simulate_fruitlets(args: argparse.Namespace) -> int:
     from smallcrop_pipelines.capture.rig import normalise_encoding
     from smallcrop_pipelines.sim.generate import default_camera
-    from smallcrop_pipelines.sim.season import MAX_PER_CLUSTER, hand_held_distance_m, simulate_fruitlet_season
+    from smallcrop_pipelines.sim.season import (
+        captures_per_cluster_checked,
+        hand_held_distance_m,
+        simulate_fruitlet_season,
+    )
 
     days = _season_days(args.days, "simulate fruitlets")
     clusters = 4 if args.clusters is None else args.clusters
@@ -396,10 +400,7 @@ def cmd_simulate_fruitlets(args: argparse.Namespace) -> int:
         default_camera(args.width, args.height, fx=args.fx, baseline_m=args.baseline_m)
         if distance:
             hand_held_distance_m(distance["distance_m"])
-        if not 1 <= args.captures_per_cluster <= MAX_PER_CLUSTER:
-            raise ValueError(
-                f"--captures-per-cluster must be 1..{MAX_PER_CLUSTER} (got {args.captures_per_cluster})"
-            )
+        captures_per_cluster_checked(args.captures_per_cluster)
     except ValueError as exc:
         print(f"smallcrop: simulate fruitlets: {exc}", file=sys.stderr)
         return 2

@@ -177,7 +177,7 @@ def test_simulate_fruitlets_writes_the_contract_layout(tmp_path, capsys):
     assert main(["simulate", "fruitlets", *far_args]) == 0
     assert "wrote 1 capture(s)" in capsys.readouterr().out
     assert main([*argv, "--captures-per-cluster", "0"]) == 2
-    assert "--captures-per-cluster must be 1..8 (got 0)" in capsys.readouterr().err
+    assert "captures_per_cluster must be an integer in 1..8 (got 0)" in capsys.readouterr().err
     assert main([*argv, "--distance-m", "0.5", "0.4"]) == 2
     assert "distance_m must be near <= far within 0.05..3 m (got 0.5, 0.4)" in capsys.readouterr().err
 

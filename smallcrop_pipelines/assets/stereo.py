@@ -164,7 +164,7 @@ def _disparity(
         if config.follow_scene:
             band = search_band(pair["left"], pair["right"], rig, configured_m, tolerance, auto_downscale(rig))
         else:
-            band = SearchBand(configured_m, tolerance, "configured", 0, float("nan"))
+            band = SearchBand.configured(configured_m, tolerance)
     working_distance_m = band.working_distance_m
     if band.source == "scene":
         near, far = depth_range_m(configured_m, tolerance)

@@ -628,7 +628,12 @@ def _captures(
             yield SeasonCapture(day_text, name, scene, view, ids, _rows(scene, view, present, day_text, name))
 
 
-def _per_cluster(value: object) -> int:
+def captures_per_cluster_checked(value: object) -> int:
+    """``captures_per_cluster`` checked: an integer in 1..:data:`MAX_PER_CLUSTER`.
+
+    Raises:
+        ValueError: naming the setting and the accepted range.
+    """
     if (
         isinstance(value, bool)
         or not isinstance(value, int | np.integer)
@@ -655,7 +660,7 @@ def iter_fruitlet_season(
     captures), with their scenes and rendered views (masks, labels) for tests and evaluation."""
     camera = default_camera(width, height, fx=fx, baseline_m=baseline_m)
     distance_m = hand_held_distance_m(distance_m)
-    per_cluster = _per_cluster(captures_per_cluster)
+    per_cluster = captures_per_cluster_checked(captures_per_cluster)
     day_list, plants, _ = _plants(n_clusters, days, seed, camera, levels, distance_m)
     yield from _captures(plants, day_list, seed, levels, distance_m, per_cluster)
 
@@ -712,7 +717,7 @@ def simulate_fruitlet_season(
     encoding = normalise_encoding(encoding)
     camera = default_camera(width, height, fx=fx, baseline_m=baseline_m)
     distance_m = hand_held_distance_m(distance_m)
-    per_cluster = _per_cluster(captures_per_cluster)
+    per_cluster = captures_per_cluster_checked(captures_per_cluster)
     day_list, plants, tag_ids = _plants(n_clusters, days, seed, camera, levels, distance_m)
     root.mkdir(parents=True, exist_ok=True)
     truth_dir.mkdir(parents=True, exist_ok=True)

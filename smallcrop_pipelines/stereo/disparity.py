@@ -247,6 +247,17 @@ class SearchBand:
     #: :data:`PROBE_MIN_MATCHES` matches.
     subject_depth_m: float
 
+    @classmethod
+    def configured(
+        cls,
+        working_distance_m: float,
+        depth_tolerance: float,
+        matches: int = 0,
+        subject_depth_m: float = math.nan,
+    ) -> SearchBand:
+        """The section's own band (no look at the scene, or nothing in it to move the band)."""
+        return cls(float(working_distance_m), float(depth_tolerance), "configured", matches, subject_depth_m)
+
     def to_dict(self) -> dict[str, float | int | str]:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
 
@@ -276,23 +287,13 @@ def search_band(
     near, far = depth_range_m(working_distance_m, depth_tolerance)
     depths = scene_depths_m(left, right, rig, downscale)
     if depths.size < PROBE_MIN_MATCHES:
-        subject = float("nan")
-        recentre = False
-    else:
-        subject = float(np.quantile(depths, SUBJECT_QUANTILE))
-        recentre = not (
-            near <= subject * (1 - SUBJECT_DEPTH_SPREAD) and subject * (1 + SUBJECT_DEPTH_SPREAD) <= far
-        )
-    if recentre:
-        nearest = rig.depth_m(rig.width - 2.0)  # the nearest depth matchable inside the image
-        working = max(subject, nearest / (1 - depth_tolerance))
-    return SearchBand(
-        working_distance_m=working if recentre else float(working_distance_m),
-        depth_tolerance=float(depth_tolerance),
-        source="scene" if recentre else "configured",
-        matches=int(depths.size),
-        subject_depth_m=subject,
-    )
+        return SearchBand.configured(working_distance_m, depth_tolerance, int(depths.size))
+    subject = float(np.quantile(depths, SUBJECT_QUANTILE))
+    if near <= subject * (1 - SUBJECT_DEPTH_SPREAD) and subject * (1 + SUBJECT_DEPTH_SPREAD) <= far:
+        return SearchBand.configured(working_distance_m, depth_tolerance, int(depths.size), subject)
+    nearest = rig.depth_m(rig.width - 2.0)  # the nearest depth matchable inside the image
+    working = max(subject, nearest / (1 - depth_tolerance))
+    return SearchBand(working, float(depth_tolerance), "scene", int(depths.size), subject)
 
 
 # --------------------------------------------------------------------------- matching
