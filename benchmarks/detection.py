@@ -179,21 +179,21 @@ def prepare(
         relpath = npz.stem.replace("__", "/")
         z = dict(np.load(npz))
         frame = replay.read(relpath)
-        if "band_m" not in z:  # the pipeline's search band (disparities asset), once per capture
-            band = search_band(
-                frame.left, frame.right, frame.rig, distance, tolerance, auto_downscale(frame.rig)
+        # the band the pipeline searches (the disparities asset's search_band); a disparity of
+        # the cache (the configured band's unless it says otherwise) is recomputed when it differs
+        band = search_band(frame.left, frame.right, frame.rig, distance, tolerance, auto_downscale(frame.rig))
+        searched = (float(z.get("band_m", distance)), float(z.get("band_t", tolerance)))
+        if "disparity" not in z or searched != (band.working_distance_m, band.depth_tolerance):
+            z["disparity"] = sgbm.compute(
+                frame.left,
+                frame.right,
+                frame.rig,
+                working_distance_m=band.working_distance_m,
+                depth_tolerance=band.depth_tolerance,
             )
-            if band.working_distance_m != distance or "disparity" not in z:
-                z["disparity"] = sgbm.compute(
-                    frame.left,
-                    frame.right,
-                    frame.rig,
-                    working_distance_m=band.working_distance_m,
-                    depth_tolerance=tolerance,
-                )
-                computed += 1
-            z["band_m"] = np.float64(band.working_distance_m)
+            z["band_m"], z["band_t"] = np.float64(band.working_distance_m), np.float64(band.depth_tolerance)
             np.savez_compressed(npz, **z)
+            computed += 1
         c = z["corners"]
         tid, ham, margin = z["tag"]
         parts = relpath.split("/")

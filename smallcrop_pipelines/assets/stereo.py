@@ -39,8 +39,8 @@ class StereoConfig(dg.Config):
     up to a few centimetres in front of and behind its tag: 0.265 m ± 40 % covers 0.16–0.37 m.
     A panicle scan is taken at about 0.3 m (± the backend's default band, 1/3). The disparity
     backend derives its search range from the rig and these. A capture whose subject lies
-    outside its section's band (held nearer or farther than expected) is searched around the
-    subject's depth instead, found by sparse matches (``follow_scene``;
+    outside its section's band (held nearer or farther than expected) is searched over the band
+    widened to take in the subject's depth, found by sparse matches (``follow_scene``;
     :func:`~smallcrop_pipelines.stereo.disparity.search_band`).
     """
 
@@ -168,14 +168,18 @@ def _disparity(
     working_distance_m = band.working_distance_m
     if band.source == "scene":
         near, far = depth_range_m(configured_m, tolerance)
+        lo, hi = depth_range_m(band.working_distance_m, band.depth_tolerance)
         context.log.info(
             f"{frame_attrs['relpath']}: the subject is at {band.subject_depth_m:.2f} m, not well inside "
-            f"the {section} band {near:.2f}–{far:.2f} m: disparities searched around it instead "
-            f"({band.working_distance_m:.2f} m ± {tolerance:.0%})"
+            f"the {section} band {near:.2f}–{far:.2f} m: disparities searched over {lo:.2f}–{hi:.2f} m"
         )
     with timed(timings, "disparity_s"):
         disp = disparity.compute(
-            pair["left"], pair["right"], rig, working_distance_m=working_distance_m, depth_tolerance=tolerance
+            pair["left"],
+            pair["right"],
+            rig,
+            working_distance_m=working_distance_m,
+            depth_tolerance=band.depth_tolerance,
         )
     values = disp[np.isfinite(disp)]
     front = values[values + rig.doffs_px > 0]  # in front of the camera
@@ -186,7 +190,7 @@ def _disparity(
         "max_disparity_px": float(values.max()) if values.size else float("nan"),
         "median_depth_m": float(rig.depth_m(float(np.median(front)))) if front.size else float("nan"),
         "working_distance_m": working_distance_m,
-        "depth_tolerance": tolerance,
+        "depth_tolerance": band.depth_tolerance,
     }
     backend = disparity.describe_for(rig)
     # a capture without a valid disparity (an empty scene) has NaN statistics: stored as null

@@ -239,7 +239,7 @@ class SearchBand:
 
     working_distance_m: float
     depth_tolerance: float
-    #: ``"configured"``: the section's band; ``"scene"``: re-centred on the scene's subject.
+    #: ``"configured"``: the section's band; ``"scene"``: widened to take in the scene's subject.
     source: str
     #: Sparse matches found (:func:`scene_depths_m`).
     matches: int
@@ -270,7 +270,7 @@ def search_band(
     depth_tolerance: float = DEPTH_TOLERANCE,
     downscale: int = 1,
 ) -> SearchBand:
-    """The configured band, unless the pair's subject lies outside it or at its edge.
+    """The configured band, widened to take in the pair's subject where it lies outside or at its edge.
 
     A section's band (:func:`depth_range_m` of its working distance) is an expectation about how
     far the camera is held; a capture taken from farther or nearer would otherwise get no valid
@@ -279,10 +279,11 @@ def search_band(
     (:func:`scene_depths_m`), and its subject's depth ``s`` taken at their
     :data:`SUBJECT_QUANTILE`. While the band holds ``s (1 ± SUBJECT_DEPTH_SPREAD)``, or there are
     fewer than :data:`PROBE_MIN_MATCHES` matches to judge by, the band stands (the capture is
-    matched exactly as configured); otherwise the band is centred on ``s`` with the same
-    relative tolerance — or, for a subject so near that the band's near end would lie where both
-    cameras no longer see a point inside the image (its disparity the image width), the band
-    that starts there.
+    matched exactly as configured). Otherwise the band searched runs from the nearer to the
+    farther end of the configured band and of ``s``'s own (the same relative tolerance about
+    ``s``): whatever the configured band covered stays covered, so a subject misjudged — a
+    distant canopy that holds most of the matches — costs search time, not the cluster. Its near
+    end is not nearer than the nearest depth both cameras see inside the image.
     """
     near, far = depth_range_m(working_distance_m, depth_tolerance)
     depths = scene_depths_m(left, right, rig, downscale)
@@ -291,9 +292,10 @@ def search_band(
     subject = float(np.quantile(depths, SUBJECT_QUANTILE))
     if near <= subject * (1 - SUBJECT_DEPTH_SPREAD) and subject * (1 + SUBJECT_DEPTH_SPREAD) <= far:
         return SearchBand.configured(working_distance_m, depth_tolerance, int(depths.size), subject)
-    nearest = rig.depth_m(rig.width - 2.0)  # the nearest depth matchable inside the image
-    working = max(subject, nearest / (1 - depth_tolerance))
-    return SearchBand(working, float(depth_tolerance), "scene", int(depths.size), subject)
+    s_near, s_far = depth_range_m(subject, depth_tolerance)
+    lo = max(min(near, s_near), rig.depth_m(rig.width - 2.0))  # the nearest depth matchable in the image
+    hi = max(far, s_far)
+    return SearchBand((lo + hi) / 2, (hi - lo) / (hi + lo), "scene", int(depths.size), subject)
 
 
 # --------------------------------------------------------------------------- matching

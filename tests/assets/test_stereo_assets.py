@@ -217,7 +217,7 @@ def test_unrectified_rig_is_rectified_by_the_pipeline(capture_root, tmp_path):
 @pytest.mark.parametrize("follow_scene", [True, False])
 def test_a_capture_held_farther_than_its_section_band_is_searched_where_it_is(tmp_path, follow_scene):
     # a fruitlet capture at 0.55 m, beyond the fruitlet band (0.16–0.37 m): the probe finds the
-    # subject and the disparities are searched around it; with follow_scene off the band stands
+    # subject and the band is widened to take it in; with follow_scene off the band stands
     # and the plane has no valid disparity (what a capture held that far got before)
     root = tmp_path / "captures"
     root.mkdir()

@@ -372,7 +372,7 @@ class TestTextureFilter:
 
 
 class TestSearchBand:
-    """The scene's subject from sparse matches, and the band re-centred only when it lies outside."""
+    """The scene's subject from sparse matches, and the band widened only when it lies outside."""
 
     BAND = (FRUITLET_WORKING_DISTANCE_M, FRUITLET_DEPTH_TOLERANCE)  # 0.159–0.371 m
 
@@ -392,23 +392,29 @@ class TestSearchBand:
         assert band.depth_tolerance == FRUITLET_DEPTH_TOLERANCE and band.matches >= PROBE_MIN_MATCHES
 
     @pytest.mark.parametrize("z", [0.5, 0.35, 0.16])  # beyond, at the far edge, at the near edge
-    def test_subject_outside_or_at_the_edge_recentres(self, z):
+    def test_subject_outside_or_at_the_edge_widens_the_band_to_take_it_in(self, z):
         left, right, _ = plane_pair(SMALL, z, seed=5)
         band = search_band(left, right, SMALL, *self.BAND)
-        assert band.source == "scene"
-        assert band.working_distance_m == pytest.approx(z, rel=0.02)
+        assert band.source == "scene" and band.subject_depth_m == pytest.approx(z, rel=0.02)
+        near, far = depth_range_m(band.working_distance_m, band.depth_tolerance)
+        configured = depth_range_m(*self.BAND)
+        subject = depth_range_m(band.subject_depth_m, FRUITLET_DEPTH_TOLERANCE)
+        assert near == pytest.approx(min(configured[0], subject[0]))
+        assert far == pytest.approx(max(configured[1], subject[1]))
         lo, num = working_range_px(SMALL, band.working_distance_m, band.depth_tolerance)
         assert lo < SMALL.disparity_px(z) < lo + num - 1
         disp = sgbm_disparity(left, right, min_disparity_px=lo, num_disparities=num, downscale=1)
         assert np.nanmedian(depth_from_disparity(disp, SMALL)) == pytest.approx(z, rel=0.01)
 
     @pytest.mark.parametrize("z", [0.1, 0.12])
-    def test_a_subject_too_near_for_a_centred_band_gets_the_nearest_one(self, z):
-        # centred on 0.1 m, the band would start at 0.06 m, a disparity of 594 px in a 480 px
-        # image: it starts at the nearest depth matchable in the image instead, and holds z
+    def test_a_subject_too_near_for_its_own_band_gets_the_nearest_matchable_one(self, z):
+        # about 0.1 m, the subject's band would start at 0.06 m, a disparity of 594 px in a 480 px
+        # image: the band starts at the nearest depth matchable in the image instead, and holds z
         left, right, _ = plane_pair(SMALL, z, seed=9)
         band = search_band(left, right, SMALL, *self.BAND)
         assert band.source == "scene" and band.subject_depth_m == pytest.approx(z, rel=0.02)
+        near, far = depth_range_m(band.working_distance_m, band.depth_tolerance)
+        assert near == pytest.approx(SMALL.depth_m(SMALL.width - 2.0)) and far == pytest.approx(0.371)
         lo, num = working_range_px(SMALL, band.working_distance_m, band.depth_tolerance)
         assert lo < SMALL.disparity_px(z) < lo + num - 1
         disp = sgbm_disparity(left, right, min_disparity_px=lo, num_disparities=num, downscale=1)
@@ -429,6 +435,24 @@ class TestSearchBand:
         band = search_band(left, right, SMALL, *self.BAND)
         assert band.source == "configured"
         assert band.subject_depth_m == pytest.approx(0.28, rel=0.03)
+
+    def test_a_subject_misjudged_on_a_far_canopy_keeps_what_the_band_covered(self):
+        # the right 20 % a cluster at 0.3 m, the rest a canopy at 1.5 m: the subject quantile
+        # lands on the canopy, and the band grows to take it in without losing the cluster
+        near_l, near_r, _ = plane_pair(SMALL, 0.3, seed=10)
+        far_l, far_r, _ = plane_pair(SMALL, 1.5, seed=11)
+        cut = int(0.8 * SMALL.width)
+        edge = cut - int(SMALL.disparity_px(0.3))
+        left = np.concatenate([far_l[:, :cut], near_l[:, cut:]], axis=1)
+        right = np.concatenate([far_r[:, :edge], near_r[:, edge:]], axis=1)
+        band = search_band(left, right, SMALL, *self.BAND)
+        assert band.source == "scene" and band.subject_depth_m > 1.0
+        near, far = depth_range_m(band.working_distance_m, band.depth_tolerance)
+        assert near == pytest.approx(0.159) and far > 1.5
+        lo, num = working_range_px(SMALL, band.working_distance_m, band.depth_tolerance)
+        disp = sgbm_disparity(left, right, min_disparity_px=lo, num_disparities=num, downscale=1)
+        cluster = depth_from_disparity(disp, SMALL)[:, cut + 8 : -8]
+        assert np.nanmedian(cluster) == pytest.approx(0.3, rel=0.01)
 
     def test_too_few_matches_keep_the_band(self):
         flat = np.full((SMALL.height, SMALL.width, 3), 90, np.uint8)
