@@ -420,16 +420,23 @@ class TestSearchBand:
         disp = sgbm_disparity(left, right, min_disparity_px=lo, num_disparities=num, downscale=1)
         assert np.nanmedian(depth_from_disparity(disp, SMALL)) == pytest.approx(z, rel=0.01)
 
-    def test_a_backdrop_behind_the_subject_does_not_move_the_band(self):
-        # the right 30 % of the left image a subject at 0.28 m, the rest a backdrop at 0.55 m
-        # (in the right image the subject hides the backdrop from its left edge's match on):
-        # most matches lie outside the band, but the subject (the nearer matches) inside
-        near_l, near_r, _ = plane_pair(SMALL, 0.28, seed=6)
-        far_l, far_r, _ = plane_pair(SMALL, 0.55, seed=7)
-        cut = int(0.7 * SMALL.width)
-        edge = cut - int(SMALL.disparity_px(0.28))
+    @staticmethod
+    def _before_backdrop(z_subject: float, z_back: float, share: float, seed: int):
+        """A pair whose right ``share`` of the left image is a plane at ``z_subject`` and the rest
+        one at ``z_back`` (in the right image the subject hides the backdrop from its left edge's
+        match on); returns (left, right, first subject column)."""
+        near_l, near_r, _ = plane_pair(SMALL, z_subject, seed=seed)
+        far_l, far_r, _ = plane_pair(SMALL, z_back, seed=seed + 1)
+        cut = int((1 - share) * SMALL.width)
+        edge = cut - int(SMALL.disparity_px(z_subject))
         left = np.concatenate([far_l[:, :cut], near_l[:, cut:]], axis=1)
         right = np.concatenate([far_r[:, :edge], near_r[:, edge:]], axis=1)
+        return left, right, cut
+
+    def test_a_backdrop_behind_the_subject_does_not_move_the_band(self):
+        # a subject at 0.28 m in 30 % of the image, a backdrop at 0.55 m: most matches lie
+        # outside the band, but the subject (the nearer matches) inside
+        left, right, _ = self._before_backdrop(0.28, 0.55, 0.3, seed=6)
         depths = scene_depths_m(left, right, SMALL)
         assert np.mean(depths > 0.45) > 0.5
         band = search_band(left, right, SMALL, *self.BAND)
@@ -437,14 +444,9 @@ class TestSearchBand:
         assert band.subject_depth_m == pytest.approx(0.28, rel=0.03)
 
     def test_a_subject_misjudged_on_a_far_canopy_keeps_what_the_band_covered(self):
-        # the right 20 % a cluster at 0.3 m, the rest a canopy at 1.5 m: the subject quantile
-        # lands on the canopy, and the band grows to take it in without losing the cluster
-        near_l, near_r, _ = plane_pair(SMALL, 0.3, seed=10)
-        far_l, far_r, _ = plane_pair(SMALL, 1.5, seed=11)
-        cut = int(0.8 * SMALL.width)
-        edge = cut - int(SMALL.disparity_px(0.3))
-        left = np.concatenate([far_l[:, :cut], near_l[:, cut:]], axis=1)
-        right = np.concatenate([far_r[:, :edge], near_r[:, edge:]], axis=1)
+        # a cluster at 0.3 m in 20 % of the image, a canopy at 1.5 m: the subject quantile lands
+        # on the canopy, and the band grows to take it in without losing the cluster
+        left, right, cut = self._before_backdrop(0.3, 1.5, 0.2, seed=10)
         band = search_band(left, right, SMALL, *self.BAND)
         assert band.source == "scene" and band.subject_depth_m > 1.0
         near, far = depth_range_m(band.working_distance_m, band.depth_tolerance)
