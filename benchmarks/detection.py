@@ -127,7 +127,7 @@ def prepare(
     from smallcrop_pipelines.resources.cameras import ReplayStereoCamera
     from smallcrop_pipelines.resources.disparity import SgbmDisparity
     from smallcrop_pipelines.sim.generate import default_camera
-    from smallcrop_pipelines.sim.season import simulate_fruitlet_season
+    from smallcrop_pipelines.sim.season import DISTANCE_M, simulate_fruitlet_season
     from smallcrop_pipelines.stereo.disparity import auto_downscale, search_band
 
     stereo = StereoConfig()  # the pipeline's own search range for fruitlet captures
@@ -156,7 +156,7 @@ def prepare(
             seed=seed,
             encoding=encoding,
             **camera,
-            **({} if distance_m is None else {"distance_m": distance_m}),
+            distance_m=distance_m or DISTANCE_M,
         )
         replay = ReplayStereoCamera(root=str(folder / "captures"))
         for ref in replay.captures():

@@ -382,6 +382,7 @@ def cmd_simulate_fruitlets(args: argparse.Namespace) -> int:
     from smallcrop_pipelines.capture.rig import normalise_encoding
     from smallcrop_pipelines.sim.generate import default_camera
     from smallcrop_pipelines.sim.season import (
+        DISTANCE_M,
         captures_per_cluster_checked,
         hand_held_distance_m,
         simulate_fruitlet_season,
@@ -395,11 +396,9 @@ def cmd_simulate_fruitlets(args: argparse.Namespace) -> int:
     except ValueError as exc:
         print(f"smallcrop: simulate fruitlets: --encoding {exc}", file=sys.stderr)
         return 2
-    distance = {} if args.distance_m is None else {"distance_m": tuple(args.distance_m)}
     try:
         default_camera(args.width, args.height, fx=args.fx, baseline_m=args.baseline_m)
-        if distance:
-            hand_held_distance_m(distance["distance_m"])
+        distance_m = hand_held_distance_m(args.distance_m or DISTANCE_M)
         captures_per_cluster_checked(args.captures_per_cluster)
     except ValueError as exc:
         print(f"smallcrop: simulate fruitlets: {exc}", file=sys.stderr)
@@ -415,7 +414,7 @@ def cmd_simulate_fruitlets(args: argparse.Namespace) -> int:
         height=args.height,
         fx=args.fx,
         baseline_m=args.baseline_m,
-        **distance,
+        distance_m=distance_m,
         captures_per_cluster=args.captures_per_cluster,
     )
     print(
